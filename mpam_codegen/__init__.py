@@ -1,21 +1,18 @@
 """mpam_codegen: small, fast, verified C for the static model of miniaturized McKibben actuators.
 
-Data flow, one module a step:  scene -> derivation/model -> tiers -> emit -> verify_host/verify_avr -> bench.
+Stages, each a subpackage that imports only the ones before it (docs/architecture.md):
+spec -> physics -> targets -> tiers -> emit -> check -> pipeline -> reports -> cli.
 """
-from .scene import Scene, SceneError, load, shipped  # noqa: F401
-
-__version__ = "0.1.0"
+from .physics.model import Model
+from .spec import Scene, SceneError, load, shipped  # noqa: F401
+from .version import __version__  # noqa: F401
 
 
 def forward(scene, p):
     """Forward map and Jacobian of a scene (object, path or shipped name) at pressures ``p``."""
-    from .model import Model
-
     return Model(scene if isinstance(scene, Scene) else load(scene)).forward(p)
 
 
 def inverse(scene, dl):
     """Lowest pressure giving displacement ``dl`` (NaN where unreachable)."""
-    from .model import Model
-
     return Model(scene if isinstance(scene, Scene) else load(scene)).inverse(dl)

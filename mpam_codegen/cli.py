@@ -7,12 +7,19 @@ import math
 import sys
 from pathlib import Path
 
-from . import scene as scene_mod
-from .scene import FIELDS, SceneError
+from mpam_codegen import spec as scene_mod
+from mpam_codegen.spec import FIELDS, SceneError
+from mpam_codegen.physics.model import Model
+import numpy as np
+from mpam_codegen.physics.effector import solve_cli
+from mpam_codegen.reports.plots import plot_scene
+from mpam_codegen.reports.model_doc import write_model_md
+from mpam_codegen.pipeline.build import build_scenes
+from mpam_codegen.reports.bench import main as bench_main
+from mpam_codegen.reports.avr import write_report
 
 
 def _scene_and_model(spec: str):
-    from .model import Model
 
     sc = scene_mod.load(spec)
     return sc, Model(sc)
@@ -22,12 +29,10 @@ def cmd_solve(args) -> int:
     # --- effector branch: `solve --scene eff3 P1 P2 P3 [...]` prints the tip (mpam_codegen/effector.py)
     sc0 = scene_mod.load(args.scene)
     if getattr(sc0, "kind", None) == "effector":
-        from .effector import solve_cli
 
         return solve_cli(sc0, args)
     # --- end effector branch
     sc, m = _scene_and_model(args.scene)
-    import numpy as np
 
     p = np.array(args.pressures, dtype=float)
     bad = [x for x in args.pressures if not (math.isfinite(x) and x >= 0)]
@@ -54,7 +59,6 @@ def cmd_solve(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plots import plot_scene
 
     sc = scene_mod.load(args.scene)
     for path in plot_scene(sc, Path(args.out)):
@@ -63,7 +67,6 @@ def cmd_plot(args) -> int:
 
 
 def cmd_docs(args) -> int:
-    from .docs import write_model_md
 
     path = write_model_md(Path(args.out))
     print(path)
@@ -71,7 +74,6 @@ def cmd_docs(args) -> int:
 
 
 def cmd_build(args) -> int:
-    from .build import build_scenes
 
     specs = args.scene or scene_mod.shipped()
     build_scenes(specs, Path(args.out), check=args.check, verbose=not args.quiet)
@@ -79,13 +81,11 @@ def cmd_build(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import main as bench_main
 
     return bench_main(args.scene or None, Path(args.out), args.quick)
 
 
 def cmd_avr(args) -> int:
-    from .avr_report import write_report
 
     specs = args.scene or scene_mod.shipped()
     path = write_report(specs, Path(args.out), tiers=args.tier or None)

@@ -26,9 +26,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpam_codegen import accuracy, build, reference, verify_host as vh
-from mpam_codegen.model import Model
-from mpam_codegen.scene import FIELDS, Scene, load, shipped
+from mpam_codegen.check import accuracy
+
+from mpam_codegen.pipeline import build
+
+from mpam_codegen.physics import reference
+
+from mpam_codegen.targets import host as vh
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import FIELDS, Scene, load, shipped
 
 REPO = Path(__file__).resolve().parent.parent
 GENERATED = REPO / "generated"

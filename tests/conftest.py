@@ -14,9 +14,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mpam_codegen import reference
-from mpam_codegen.model import Model
-from mpam_codegen.scene import FIELDS, Scene, load
+from mpam_codegen.physics import reference
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import FIELDS, Scene, load
 
 #: MODEL.md section 9 / issue 2: Python model against the mpmath reference.
 TOL_MODEL = 1e-12

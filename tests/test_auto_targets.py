@@ -13,8 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpam_codegen import accuracy, build, reference, scene, verify_avr
-from mpam_codegen.model import Model
+from mpam_codegen.check import accuracy
+
+from mpam_codegen.pipeline import build
+
+from mpam_codegen.physics import reference
+
+from mpam_codegen import spec as scene
+
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.physics.model import Model
 
 REPO = Path(__file__).resolve().parents[1]
 SIX_FIELDS_TARGET = 15_000

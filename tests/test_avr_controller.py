@@ -28,7 +28,7 @@ from typing import Dict, List
 import numpy as np
 import pytest
 
-from mpam_codegen import verify_avr as va
+from mpam_codegen.targets import avr as va
 
 ROOT = Path(__file__).resolve().parents[1]
 CTRL_DIR = ROOT / "c_harness" / "avr" / "controller"
@@ -158,7 +158,8 @@ def _run_sim(workdir: Path) -> SimRun:
 def _dl_of(p: np.ndarray) -> np.ndarray:
     """The model's displacement (m) at pressures p (Pa): the Python model of the scene."""
     if "model" not in _cache:
-        from mpam_codegen import model, scene
+        from mpam_codegen.physics import model
+        from mpam_codegen import spec as scene
         _cache["model"] = model.Model(scene.load(SCENE))
     return np.asarray(_cache["model"].forward(np.asarray(p, dtype=float))["dl"])  # type: ignore[union-attr]
 

@@ -31,8 +31,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpam_codegen import avr_report, build, scene as scene_mod, verify_avr
-from mpam_codegen.avr_report import STATUS
+from mpam_codegen.reports import avr as avr_report
+
+from mpam_codegen.pipeline import build
+
+from mpam_codegen import spec as scene_mod
+
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.reports.avr import STATUS
 from mpam_codegen.tiers import TIER_NAMES, make_tier
 
 #: Normalized error budget on the AVR (MODEL.md section 9, float scenes).

@@ -1,4 +1,4 @@
-"""Self-test of the AVR harness (c_harness/avr) and its driver (mpam_codegen.verify_avr).
+"""Self-test of the AVR harness (c_harness/avr) and its driver (mpam_codegen.targets.avr).
 
 A hand-written toy float scene following docs/contract.md is written into tmp_path,
 built for the ATmega2560, run in simavr, and compared with numpy float32 evaluation of
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from mpam_codegen import verify_avr as va
+from mpam_codegen.targets import avr as va
 
 TOY_H = """\
 #ifndef TOY_H

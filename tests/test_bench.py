@@ -14,14 +14,16 @@ import shutil
 import numpy as np
 import pytest
 
-from mpam_codegen import bench, scene as scene_mod
+from mpam_codegen.reports import bench
+
+from mpam_codegen import spec as scene_mod
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def _avr_toolchain() -> bool:
     try:
-        from mpam_codegen import verify_avr
+        from mpam_codegen.targets import avr as verify_avr
 
         verify_avr.check_toolchain()
         return True

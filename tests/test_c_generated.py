@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 import c_helpers as H
-from mpam_codegen import build, verify_host as vh
-from mpam_codegen.model import Model
-from mpam_codegen.scene import load
+from mpam_codegen.pipeline import build
+from mpam_codegen.targets import host as vh
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import load
 from mpam_codegen.tiers import TIER_NAMES, make_tier
 
 REFRESH = "python -m mpam_codegen build"

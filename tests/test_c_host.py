@@ -21,9 +21,10 @@ import numpy as np
 import pytest
 
 import c_helpers as H
-from mpam_codegen import accuracy, verify_host as vh
-from mpam_codegen.model import Model
-from mpam_codegen.scene import load
+from mpam_codegen.check import accuracy
+from mpam_codegen.targets import host as vh
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import load
 
 pytestmark = H.needs_cc
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from mpam_codegen import docs
+from mpam_codegen.reports import model_doc as docs
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL_MD = ROOT / "docs" / "model.md"
@@ -99,7 +99,7 @@ def test_documented_findings_are_true():
 
 
 def test_lame_check_is_zero():
-    from mpam_codegen import derivation as dv
+    from mpam_codegen.physics import derivation as dv
 
     for law in docs.LAWS:
         assert dv.derive(law, check_lame=True).lame_check == 0
@@ -111,7 +111,7 @@ def test_plot_cli_writes_pngs(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     printed = [Path(ln) for ln in r.stdout.split()]
-    from mpam_codegen.plots import figure_names
+    from mpam_codegen.reports.plots import figure_names
 
     expected = sorted(figure_names("mpam60").values())
     assert sorted(p.name for p in printed) == expected

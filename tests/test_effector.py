@@ -22,8 +22,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpam_codegen import build, effector as ef, effector_build as eb, effector_verify as ev, verify_avr
-from mpam_codegen.scene import Scene, SceneError, load, shipped
+from mpam_codegen.pipeline import build
+
+from mpam_codegen.physics import effector as ef
+
+from mpam_codegen.pipeline import effector as eb
+
+from mpam_codegen.check import effector as ev
+
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.spec import Scene, SceneError, load, shipped
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATED = ROOT / "generated"
@@ -558,7 +566,7 @@ def test_workspace_figure_exists():
     assert p.is_file() and p.stat().st_size > 20_000
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     doc = (ROOT / "docs" / "effector.md").read_text()
-    assert "figures/eff3_workspace.png" in doc and "python -m mpam_codegen.effector_plot" in doc
+    assert "figures/eff3_workspace.png" in doc and "python -m mpam_codegen.reports.effector_plot" in doc
 
 
 def test_cli_solve(m3):

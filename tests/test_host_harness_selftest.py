@@ -1,4 +1,4 @@
-"""Self-test of the host C harness and its driver (mpam_codegen.verify_host).
+"""Self-test of the host C harness and its driver (mpam_codegen.targets.host).
 
 Self-contained: hand-made toy scenes following docs/contract.md are written into
 pytest's tmp dir; the real generator is not used.
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpam_codegen import verify_host as vh
+from mpam_codegen.targets import host as vh
 
 pytestmark = pytest.mark.skipif(
     shutil.which("make") is None or not (Path("/usr/bin/gcc").exists() or shutil.which("gcc")),

@@ -27,8 +27,8 @@ import pytest
 from hypothesis import HealthCheck, Phase, assume, given, note, settings
 from hypothesis import strategies as st
 
-from mpam_codegen.model import Model
-from mpam_codegen.scene import C_KEYWORDS, FIELDS, Scene, SceneError, load
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import C_KEYWORDS, FIELDS, Scene, SceneError, load
 
 N = int(os.environ.get("MPAM_HYPOTHESIS_EXAMPLES", "25"))
 RANDOM = os.environ.get("MPAM_HYPOTHESIS_RANDOM", "") not in ("", "0")

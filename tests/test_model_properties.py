@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from mpam_codegen.scene import FIELDS
+from mpam_codegen.spec import FIELDS
 
 MAGIC = math.degrees(math.atan(math.sqrt(2.0)))  # 54.7356 deg
 #: dense over the range, then far beyond it, to 1e9 Pa

@@ -20,8 +20,8 @@ import sys
 import numpy as np
 import pytest
 
-from mpam_codegen import reference
-from mpam_codegen.scene import FIELDS, Scene
+from mpam_codegen.physics import reference
+from mpam_codegen.spec import FIELDS, Scene
 
 P_MAX = 800e3
 FAR = (1e6, 1e7, 1e8, 5e8)

@@ -25,9 +25,17 @@ import re
 import numpy as np
 import pytest
 
-from mpam_codegen import accuracy, build, reference, verify_avr, verify_host as vh
-from mpam_codegen.model import Model
-from mpam_codegen.scene import load
+from mpam_codegen.check import accuracy
+
+from mpam_codegen.pipeline import build
+
+from mpam_codegen.physics import reference
+
+from mpam_codegen.targets import avr as verify_avr
+
+from mpam_codegen.targets import host as vh
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import load
 from mpam_codegen.tiers import TIER_NAMES, make_tier
 
 F32 = np.float32

@@ -10,8 +10,8 @@ from importlib import resources
 
 import pytest
 
-from mpam_codegen.model import Model
-from mpam_codegen.scene import FIELDS, P_MAX_BOUND, Scene, SceneError, load, shipped
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import FIELDS, P_MAX_BOUND, Scene, SceneError, load, shipped
 
 SRC = "tests/scene_under_test.toml"
 

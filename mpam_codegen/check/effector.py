@@ -1,13 +1,13 @@
 """Drivers for the end-effector harnesses: host (gcc) and AVR (avr-gcc + simavr).
 
-Host: ``c_harness/host/effector_harness.c`` built with ``c_harness/host/effector.mk``;
+Host: ``mpam_codegen/targets/host/effector_harness.c`` built with ``mpam_codegen/targets/host/effector.mk``;
 lines ``f p1 p2 p3`` / ``i x y z`` in (hex floats, exact), ``%.17g`` out (exact).
 
-AVR: ``c_harness/avr/effector_harness.c`` built with ``c_harness/avr/effector.mk``
+AVR: ``mpam_codegen/targets/avr/effector_harness.c`` built with ``mpam_codegen/targets/avr/effector.mk``
 against the generated ``<name>.c``; inputs are float32 bit patterns in PROGMEM
 (``inputs.h``), outputs come back over UART0 as bit patterns, with Timer1 cycles per
 call (the calibrated empty-call overhead and the overflow interrupts removed), as
-``c_harness/avr/harness.c`` does for one actuator.
+``mpam_codegen/targets/avr/harness.c`` does for one actuator.
 """
 from __future__ import annotations
 
@@ -22,11 +22,12 @@ from typing import Sequence
 
 import numpy as np
 
-from . import verify_avr
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.targets import host
+from mpam_codegen.physics import effector as ef
 
-ROOT = Path(__file__).resolve().parent.parent
-HOST_DIR = ROOT / "c_harness" / "host"
-AVR_DIR = ROOT / "c_harness" / "avr"
+HOST_DIR = Path(host.__file__).resolve().parent
+AVR_DIR = Path(verify_avr.__file__).resolve().parent
 TIMEOUT = 120.0
 
 
@@ -252,7 +253,6 @@ def measure_avr(eff, gen_dir: Path, work: Path, n: int = 5, n_inverse: int = 40,
     {"forward": {min, median, max}, "inverse_reachable": {...}, "inverse_unreachable": {...},
     "flash_bytes", "ram_bytes", "stack_bytes"}.
     """
-    from . import effector as ef
 
     m = ef.EffectorModel(eff)
     P = ef.pressure_grid(m, n).astype(np.float32).astype(float)

@@ -17,13 +17,13 @@ a. the normalized error of every field (MODEL.md section 9) of the host C on
    (:func:`mpam_codegen.accuracy.measure_forward`); a float build is compared
    as float C;
 b. host nanoseconds per ``<name>_forward`` call (value and Jacobian) of the C
-   compiled with gcc -O2 into ``c_harness/host/bench.c``
-   (``c_harness/host/bench.mk``), every build of every tier of every scene
+   compiled with gcc -O2 into ``mpam_codegen/targets/host/bench.c``
+   (``mpam_codegen/targets/host/bench.mk``), every build of every tier of every scene
    run round-robin for several rounds, so that machine noise hits them alike;
    ratios to the ``generic`` tier of the same build;
 c. ATmega2560 cycles (min, median, max) in simavr over a few hundred float
    pressures across the range, and the flash and static RAM of the model code
-   (:mod:`mpam_codegen.verify_avr`);
+   (:mod:`mpam_codegen.targets.avr`);
 d. baselines: the ``generic`` tier (CasADi ``fast_newton`` in C), CasADi's own
    Python call of a contact-stage Function with value and Jacobian
    (``Model._contact_fun`` and the generic tier's ``s1``), and
@@ -53,11 +53,20 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import __version__
-from . import accuracy, reference
-from . import scene as scene_mod
-from .model import Model
-from .scene import FIELDS, Scene
+from mpam_codegen.version import __version__
+from mpam_codegen.targets import host as host_target
+from mpam_codegen.check import accuracy
+from mpam_codegen.physics import reference
+from mpam_codegen import spec as scene_mod
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import FIELDS, Scene
+from mpam_codegen import tiers
+from mpam_codegen.physics.lookup import reference_at
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.tiers import evaluate
+from mpam_codegen.pipeline import build
+from mpam_codegen.tiers import make_tier
+from mpam_codegen.reports.avr import toolchain_versions
 
 __all__ = [
     "Params",
@@ -75,7 +84,7 @@ __all__ = [
 ]
 
 REGENERATE = "python -m mpam_codegen bench"
-HOST_DIR = Path(__file__).resolve().parent.parent / "c_harness" / "host"
+HOST_DIR = Path(host_target.__file__).resolve().parent
 BENCH_MK = HOST_DIR / "bench.mk"
 
 #: Error budget of the double build when the scene is a float scene (MODEL.md section 7 default).
@@ -141,7 +150,6 @@ def tier_names(scene: Scene) -> list[str]:
     ``generic`` comes first (it is the baseline of the ratios); the others keep
     the order ``tier_variants`` gives them.
     """
-    from . import tiers
 
     names = ["generic", "newton"]
     tv = getattr(tiers, "tier_variants", None)
@@ -224,7 +232,7 @@ class Baseline:
 # ------------------------------------------------------------------ host bench
 
 def build_bench(scene_name: str, gen_dir: Path, out_dir: Path) -> Path:
-    """Compile c_harness/host/bench.c against gen_dir/<scene_name>.{h,c} with gcc -O2."""
+    """Compile mpam_codegen/targets/host/bench.c against gen_dir/<scene_name>.{h,c} with gcc -O2."""
     env = {k: v for k, v in os.environ.items() if k not in ("CFLAGS", "LDFLAGS", "LDLIBS", "MAKEFLAGS", "MFLAGS")}
     cmd = ["make", "-B", "--no-print-directory", "-f", str(BENCH_MK), "bench",
            "CC=/usr/bin/gcc" if Path("/usr/bin/gcc").exists() else "CC=gcc",
@@ -318,16 +326,11 @@ def time_round_robin(rows: Sequence[Row], files: dict[str, Path], p: Params, log
 # ------------------------------------------------------------------------ AVR
 
 def _reference_at(model: Model, p: np.ndarray) -> dict:
-    try:  # the AVR report's helper handles gap = 0 and keeps the continuation on the branch
-        from .avr_report import reference_at
-    except ImportError:  # pragma: no cover
-        return reference.forward(model.act, p)
     return reference_at(model, p)
 
 
 def measure_avr(scene: Scene, model: Model, gen_dir: Path, out_dir: Path, n: int) -> dict:
     """Cycles (min/median/max, all and stage 1), flash/RAM and error of the emitted C on the AVR."""
-    from . import verify_avr
 
     p = accuracy.pressure_grid(scene, model, n)
     elf = verify_avr.build_firmware(scene.name, gen_dir, out_dir, p)
@@ -476,7 +479,6 @@ def _time_python(fun: Callable[[float], object], ps: Sequence[float], repeats: i
 
 def measure_baselines(scene: Scene, model: Model, generic_double, p: Params, log) -> list[Baseline]:
     """CasADi's Python calls and scipy.optimize, on the double build's grid (errors) and bench grid (timing)."""
-    from .tiers import evaluate
 
     fields = tuple(scene.outputs.fields)
     grid = accuracy.pressure_grid(scene, model, p.grid)
@@ -588,8 +590,6 @@ def _fail(row: Row, exc: Exception, log, b: Build) -> None:
 def _measure_rows(sc: Scene, model: Model, work: Path, p: Params, log, files: dict, avr_ok: bool,
                   pool) -> tuple[list[Row], object, list]:
     """Make and emit every tier of every build (this thread: CasADi); measure them in ``pool``."""
-    from . import build
-    from .tiers import make_tier
 
     rows: list[Row] = []
     futures = []
@@ -648,7 +648,6 @@ class _MemoTiers:
     NAMES = ("branch_polynomial", "choose_guess")
 
     def __enter__(self):
-        from . import tiers
 
         self.mod = tiers
         self.orig = {n: getattr(tiers, n) for n in self.NAMES if callable(getattr(tiers, n, None))}
@@ -721,7 +720,6 @@ def run(specs: Iterable | None = None, out_path: Path | str = "docs/bench.md", q
     t_start = time.monotonic()
     avr_ok = True
     try:
-        from . import verify_avr
 
         verify_avr.check_toolchain()
     except Exception as exc:
@@ -810,7 +808,6 @@ def machine_info(avr: bool = True) -> dict:
     info["packages"] = vers
     if avr:
         try:
-            from .avr_report import toolchain_versions
 
             info["avr"] = toolchain_versions()
         except Exception:
@@ -1095,7 +1092,7 @@ def render_markdown(res: Result) -> str:
         "[p_min, p_max] in the build's real type, plus P_c and one ulp either side); max|y − y_ref| / max|y_ref| "
         "per field against the mpmath reference (34 digits, `reference.forward`). A float build is compared as "
         "float C.",
-        f"- **Host time**: `c_harness/host/bench.c`, built by `make -f c_harness/host/bench.mk bench` with "
+        f"- **Host time**: `mpam_codegen/targets/host/bench.c`, built by `make -f mpam_codegen/targets/host/bench.mk bench` with "
         f"`{m.get('gcc', 'gcc')}` at `-O2 -std=c99` (no `-march`: generic x86-64) against the same emitted C. It "
         f"calls `<name>_forward` once per pressure over {p.bench_points:,} pressures of the build's grid (sorted, "
         f"as a control loop sweeping the range sees them), R passes per repeat with R calibrated to "
@@ -1107,7 +1104,7 @@ def render_markdown(res: Result) -> str:
         f"undisturbed ones (wall ≤ {UNDISTURBED} × CPU time: the process was not descheduled; all of them when "
         "fewer than 5 are), (min) the fastest; the raw median of every repeat is in Details. The time is the "
         "whole call: range and non-finite checks, stage choice, the solve, value and Jacobian.",
-        f"- **AVR cycles**: the same C compiled by avr-gcc `-Os -mmcu=atmega2560` into c_harness/avr/harness.c "
+        f"- **AVR cycles**: the same C compiled by avr-gcc `-Os -mmcu=atmega2560` into mpam_codegen/targets/avr/harness.c "
         f"(`verify_avr.build_firmware`), run in simavr (`verify_avr.run_firmware_report`) on "
         f"`accuracy.pressure_grid(scene, model, {p.avr_grid})` (float pressures, both ends, P_c and its "
         "neighbours). Timer1 at clk/1 around one call through a volatile function pointer, minus an empty "

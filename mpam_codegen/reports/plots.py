@@ -19,11 +19,10 @@ import math
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from .model import Model
-from .scene import Scene, SceneError
+from mpam_codegen.physics.model import Model
+from mpam_codegen.reports.model_doc import figure_names
+from mpam_codegen.spec import Scene, SceneError
 
 DPI = 120
 #: Highest pressure of the beta figures (Pa), as in MODEL.md section 6.
@@ -40,13 +39,10 @@ R_I_FRACTIONS = (0.2, 0.4, 0.6, 0.8)
 _META = {"Software": None}
 
 
-def figure_names(name: str) -> dict[str, str]:
-    """File names of the figures of scene ``name``, by key."""
-    return {"dl": f"{name}_fig6_dl.png", "alpha": f"{name}_fig8_9_alpha.png",
-            "thickness": f"{name}_fig10_thickness.png"}
+def _figure(w: float, h: float) -> "Figure":
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # optional dependency (the plot extra)
+    from matplotlib.figure import Figure
 
-
-def _figure(w: float, h: float) -> Figure:
     fig = Figure(figsize=(w, h), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig

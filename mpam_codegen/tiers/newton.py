@@ -1,81 +1,21 @@
-"""Implementation tiers: the CasADi functions one scene's C is generated from.
+"""The ``newton`` tier: the section 5 reduction, a degree-6 polynomial residual in v, safeguarded Newton.
 
-Every tier provides three CasADi functions with the scene's fields as outputs
-(in :data:`~mpam_codegen.scene.FIELDS` order, only those the scene asks for):
-
-* ``s0(p)``: stage 0 (before contact), closed form;
-* ``s1(p)``: stage 1 (in contact), value and Jacobian in one function;
-* ``inv1(dl) -> (p, v)``: the contact branch's inverse, explicit, and the branch
-  coordinate v (the wrapper accepts it for 0 <= v < 1).
-
-The C wrapper (templates/) picks the stage, clamps, handles non-finite input
-and the stage-0 inverse.
-
-Tiers:
-
-``generic``
-    The design card's approach as a CasADi user would write it: the 2-D
-    contact system (12)-(13) in (beta, P_o) solved by CasADi's
-    ``fast_newton`` from a cold start at (beta_c, 0), the Jacobian by the
-    implicit function theorem inside the same function.
-
-``newton``
-    The section 5 reduction, with the half-angle substitution t = tan(beta/2):
-    cos and sin of beta become rational in t, and the residual
-    sin^2(beta) (1 + t^2)^3 (det M P - N_i) is a polynomial of degree 6 in t
-    whose coefficients are affine in P.  Shifted and scaled to the branch,
-    t = t_c + (t_lock - t_c) v with v in [0, 1], it reads R(v, P) = A(v) P + B(v)
-    with A(0) = 1.  A Newton iteration in v, safeguarded by the bracket [0, 1],
-    runs a fixed number of steps (chosen at build time) from the first guess
-    v0 = q / (q + K), q = P - P_c.  No transcendental function inside the loop;
-    beta = 2 atan(t) only when the scene asks for beta.  The inverse is
-    explicit: t from dl, then P = -B(v) / A(v).
+See :mod:`mpam_codegen.tiers` for the description.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import sympy as sp
 
-from . import derivation as dv
-from .model import Model
-from .scene import FIELDS, Scene
+from ..physics import derivation as dv
+from ..physics.model import Model
+from ..spec import Scene
+from .base import Tier, _select, _stage0_fun
 
-TIER_NAMES = ("generic", "newton", "surrogate")
-
-
-@dataclass
-class Tier:
-    name: str
-    fields: tuple[str, ...]
-    s0: ca.Function
-    s1: ca.Function | None  # None when the actuator never reaches the braid (or s1_fits is used)
-    inv1: ca.Function | None
-    info: dict = field(default_factory=dict)
-    #: surrogate: the contact stage as piecewise polynomials instead of a CasADi function
-    s1_fits: list | None = None
-
-    def functions(self) -> list[ca.Function]:
-        return [f for f in (self.s0, self.s1, self.inv1) if f is not None]
-
-    @property
-    def has_s1(self) -> bool:
-        return self.s1 is not None or bool(self.s1_fits)
-
-
-def _select(out: dict, fields) -> list:
-    return [out[k] for k in fields]
-
-
-def _stage0_fun(model: Model, name: str, fields) -> ca.Function:
-    p = ca.SX.sym("p")
-    return ca.Function(f"{name}_s0", [p], _select(model.stage0(p), fields), ["p"], list(fields))
-
-
-# --------------------------------------------------------------------- newton
 @dataclass(frozen=True)
 class BranchPolynomial:
     """R(v, P) = A(v) P + B(v) on the branch, v in [0, 1]; coefficients low order first."""
@@ -377,138 +317,3 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
     return Tier("newton", fields, s0, s1, inv1, info)
 
 
-# -------------------------------------------------------------------- generic
-def generic_tier(scene: Scene, model: Model) -> Tier:
-    name, fields = scene.name, scene.outputs.fields
-    s0 = _stage0_fun(model, name, fields)
-    if not model.has_contact:
-        return Tier("generic", fields, s0, None, None, {})
-    a, c = model.act, model.const
-    DE = (a.r_o**2 - a.r_i**2) * a.E
-    # unknowns: u = (beta - beta_c) / (beta_lock - beta_c) and w = P_o / p_max, both O(1) on the
-    # branch, and the rows scaled by their change along the branch.  The concessions to float and
-    # to the hard cases: beta is carried as its offset from the contact angle and cos/sin
-    # differences are formed without cancellation (cos(b_c + d) - cos b_c = -2 sin(b_c + d/2)
-    # sin(d/2)); the solve starts from a rational guess u0(q), q = P - P_c (the newton tier's,
-    # degree 2), not at the contact point itself, from where fast_newton leaves the branch for
-    # thin walls and far pressures.  Everything else is as a CasADi user
-    # writes it: the 2-D system (12)-(13), fast_newton, the implicit function theorem.
-    x = ca.SX.sym("x", 2)
-    ps = ca.SX.sym("p")
-
-    def diffs(dd):
-        h = ca.sin(dd / 2)
-        return -2 * ca.sin(c.beta_c + dd / 2) * h, 2 * ca.cos(c.beta_c + dd / 2) * h
-
-    e_c = a.k1 * math.cos(c.beta_c) / c.cos_alpha - 1 + a.k2 / a.l0
-    kc, kr = a.k1 / c.cos_alpha, a.r_b / math.sin(c.beta_c)
-    dcos_l, dsin_l = (float(x_) for x_ in diffs(ca.DM(c.delta_beta)))
-    s1_, s2_ = abs(kc * dcos_l), abs(kr * dsin_l / a.r_o)  # change of each row's rhs along the branch
-    p_scale = max(scene.range.p_max, c.P_c)
-    dcos, dsin = diffs(c.delta_beta * x[0])
-    M, _ = model._entries(c.beta_c + c.delta_beta * x[0])
-    Po = p_scale * x[1]
-    F = ca.vertcat(((M[0][0] * ps + M[0][1] * Po) / DE - (e_c + kc * dcos)) / s1_,
-                   ((M[1][0] * ps + M[1][1] * Po) / DE - (a.gap + kr * dsin) / a.r_o) / s2_)
-    real = scene.target.real
-    tol, tol_step = (1e-14, 1e-8) if real == "double" else (1e-7, 1e-4)
-    opts = {"abstol": tol, "abstolStep": tol_step, "max_iter": 50, "error_on_fail": False}
-    rf = ca.rootfinder(f"{name}_rf", "fast_newton", ca.Function("F", [x, ps], [F]), opts)
-    pm = ca.MX.sym("p")
-    q = ca.fmax(pm - c.P_c, 0)
-    bp = branch_polynomial(model)
-    guess = Guess.fit(model, bp, scene.range.p_max, 2) or Guess.simple(bp, max(scene.range.p_max - c.P_c, 1.0))
-    sol = rf(ca.vertcat(ca.fmin(guess.sx(q), 1), 0), pm)
-    dsol = ca.jacobian(sol, pm)  # implicit function theorem; same function, so the solve is shared
-    d, po = c.delta_beta * sol[0], p_scale * sol[1]
-    b = c.beta_c + d
-    dbeta = c.delta_beta * dsol[0]
-    dc, ds = diffs(d)
-    out = {
-        "dl": a.l0 * (e_c + kc * dc),
-        "beta": b,
-        "dr": a.gap + kr * ds,
-        "p_o": po,
-        "ddl_dp": -a.l0 * a.k1 * ca.sin(b) / c.cos_alpha * dbeta,
-        "dbeta_dp": dbeta,
-    }
-    s1 = ca.Function(f"{name}_s1", [pm], _select(out, fields), ["p"], list(fields))
-    inv1 = None
-    if scene.outputs.inverse:
-        dl = ca.SX.sym("dl")
-        # beta - beta_c from dl without cancellation: cos(beta) is affine in dl
-        dl_c = a.l0 * e_c
-        cb_c, sb_c = math.cos(c.beta_c), math.sin(c.beta_c)
-        dcb = c.cos_alpha / (a.k1 * a.l0) * (dl - dl_c)
-        cb = ca.fmin(ca.fmax(cb_c + dcb, -1), 1)
-        dsb = -dcb * (cb + cb_c) / (ca.sqrt(1 - cb * cb) + sb_c)
-        u = ca.asin(dsb * cb_c - dcb * sb_c) / c.delta_beta
-        det, Ni, _ = model.det_ni(u)
-        inv1 = ca.Function(f"{name}_inv1", [dl], [Ni / det, u], ["dl"], ["p", "v"])
-    return Tier("generic", fields, s0, s1, inv1, {"max_iter": 50, "tolerance": tol, "tolerance_step": tol_step})
-
-
-def surrogate_tier(scene: Scene, model: Model) -> Tier:
-    """Stage 0 closed form, stage 1 piecewise polynomials (:mod:`surrogate`), inverse explicit."""
-    from . import surrogate
-
-    base = newton_tier(scene, model, iters=0) if model.has_contact else None
-    s0 = _stage0_fun(model, scene.name, scene.outputs.fields)
-    fits = surrogate.fit_scene(scene, model)
-    info = {"pieces": {f.field: (f.K, f.n) for f in fits}}
-    return Tier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)
-
-
-def parse_tier(name: str) -> tuple[str, int | None]:
-    """``"newton:2"`` -> ("newton", 2); ``"generic"`` -> ("generic", None)."""
-    base, _, arg = name.partition(":")
-    if base not in TIER_NAMES or (arg and (base != "newton" or not arg.isdigit() or int(arg) > 20)):
-        raise ValueError(f"unknown tier {name!r} (known: {', '.join(TIER_NAMES)}, newton:N for N = 0..20 "
-                         "fixed Newton steps)")
-    return base, (int(arg) if arg else None)
-
-
-def make_tier(scene: Scene, model: Model, tier: str | None = None) -> Tier:
-    """The tier named (or the scene's ``[target] tier``; ``auto`` is resolved by :mod:`build`)."""
-    name = tier or scene.target.tier
-    if name == "auto":
-        name = "newton"
-    base, arg = parse_tier(name)
-    if base == "newton":
-        t = newton_tier(scene, model, iters=arg)
-        if arg is not None:
-            t.name = name
-        return t
-    if base == "generic":
-        return generic_tier(scene, model)
-    return surrogate_tier(scene, model)
-
-
-def tier_variants(scene: Scene) -> list[str]:
-    """Every tier and variant the benchmark reports: the trade-off curve, not a point."""
-    return ["generic", "newton:0", "newton:1", "newton:2", "newton:3", "newton", "surrogate"]
-
-
-def evaluate(tier: Tier, model: Model, p: np.ndarray) -> dict[str, np.ndarray]:
-    """Evaluate a tier's CasADi functions in double (the same expressions the C computes)."""
-    p = np.asarray(p, float).ravel()
-    out = {k: np.empty(p.shape) for k in tier.fields}
-    stage = (p >= model.const.P_c).astype(np.int8) if tier.has_s1 else np.zeros(p.shape, np.int8)
-    for s, fun in ((0, tier.s0), (1, tier.s1)):
-        idx = np.nonzero(stage == s)[0]
-        if len(idx) == 0:
-            continue
-        if s == 1 and tier.s1_fits:
-            for f in tier.s1_fits:
-                v, d = f.evaluate(p[idx])
-                if f.field in out:
-                    out[f.field][idx] = v
-                if f.deriv in out:
-                    out[f.deriv][idx] = d
-            continue
-        res = fun.map(len(idx))(p[idx][None, :])
-        res = res if isinstance(res, (list, tuple)) else [res]
-        for k, r in zip(tier.fields, res):
-            out[k][idx] = np.asarray(r).ravel()
-    out["stage"] = stage
-    return out

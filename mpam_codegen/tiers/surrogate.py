@@ -32,9 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
-from . import reference
-from .model import Model
-from .scene import Scene
+from ..physics import reference
+from ..physics.model import Model
+from ..spec import Scene
+from .base import Tier, _stage0_fun
+from .newton import newton_tier
 
 #: value field -> its derivative field
 DERIV = {"dl": "ddl_dp", "beta": "dbeta_dp"}
@@ -184,63 +186,10 @@ def fit_scene(scene: Scene, model: Model, budget: float | None = None) -> list[P
     return fits
 
 
-def c_function(name: str, fn_name: str, fits: list[PiecewiseFit], fields: tuple[str, ...], real: str,
-               literal) -> str:
-    """C text of ``fn_name`` with CasADi's calling convention (so the wrapper calls it the same way)."""
-    R = f"{name}_real"
-    NAME = name.upper()
-    lines = [
-        "/* surrogate tier, contact stage: piecewise polynomials (mpam_codegen/surrogate.py) */",
-        "#if defined(__AVR__)",
-        "#include <avr/pgmspace.h>",
-        f"#define {NAME}_FLASH PROGMEM",
-        f"#define {NAME}_RD(x) pgm_read_float(&(x))" if real == "float" else f"#define {NAME}_RD(x) pgm_read_dword(&(x))",
-        "#else",
-        f"#define {NAME}_FLASH",
-        f"#define {NAME}_RD(x) (x)",
-        "#endif",
-    ]
-    for f in fits:
-        rows = ",\n".join("    {" + ", ".join(literal(x) for x in row) + "}" for row in f.coef)
-        lines.append(f"/* {f.field}{' and ' + f.deriv if f.deriv else ''}: K = {f.K} pieces of degree {f.n} on "
-                     f"[{f.a:.9g}, {f.b:.9g}] Pa */")
-        lines.append(f"static const {R} {name}_sur_{f.field}[{f.K}][{f.n + 1}] {NAME}_FLASH = {{\n{rows}\n}};")
-    lines += [
-        f"static int {fn_name}(const {R} **arg, {R} **res, int *iw, {R} *w, int mem)",
-        "{",
-        f"    const {R} p = arg[0][0];",
-        "    (void)iw; (void)w; (void)mem;",
-    ]
-    idx = {k: i for i, k in enumerate(fields)}
-    for f in fits:
-        s = f.field
-        lines += [
-            "    {",
-            f"        {R} y = (p - {literal(f.a)}) * {literal(f.scale)};",
-            "        int k = (int)y;",
-            f"        {R} u, v;" + ("" if not f.deriv else f" {R} d;"),
-            f"        const {R} *c;",
-            "        if (k < 0) k = 0;",
-            f"        else if (k > {f.K - 1}) k = {f.K - 1};",
-            f"        u = y - ({R})k;",
-            f"        c = {name}_sur_{s}[k];",
-            f"        v = {NAME}_RD(c[{f.n}]);",
-        ]
-        if f.deriv:
-            lines.append(f"        d = v;")
-            lines.append(f"        v = v * u + {NAME}_RD(c[{f.n - 1}]);")
-            for i in range(f.n - 2, -1, -1):
-                lines.append(f"        d = d * u + v;")
-                lines.append(f"        v = v * u + {NAME}_RD(c[{i}]);")
-        else:
-            for i in range(f.n - 1, -1, -1):
-                lines.append(f"        v = v * u + {NAME}_RD(c[{i}]);")
-        if s in idx:
-            lines.append(f"        if (res[{idx[s]}]) res[{idx[s]}][0] = v;")
-        else:
-            lines.append("        (void)v;")
-        if f.deriv and f.deriv in idx:
-            lines.append(f"        if (res[{idx[f.deriv]}]) res[{idx[f.deriv]}][0] = d * {literal(f.scale)};")
-        lines.append("    }")
-    lines += ["    return 0;", "}", ""]
-    return "\n".join(lines)
+def surrogate_tier(scene: Scene, model: Model) -> Tier:
+    """Stage 0 closed form, stage 1 piecewise polynomials (this module), inverse explicit."""
+    base = newton_tier(scene, model, iters=0) if model.has_contact else None
+    s0 = _stage0_fun(model, scene.name, scene.outputs.fields)
+    fits = fit_scene(scene, model)
+    info = {"pieces": {f.field: (f.K, f.n) for f in fits}}
+    return Tier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)

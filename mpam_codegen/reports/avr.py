@@ -6,7 +6,7 @@ for every float scene and tier and writes ``docs/avr.md``.
 :func:`measure` emits one scene's C with one tier (:func:`mpam_codegen.build.emit_scene`,
 exactly what ``build`` writes, minus the host-measured error comment), compiles it with
 avr-gcc ``-Os`` for the atmega2560 into the harness of ``c_harness/avr`` and runs it in
-simavr (:mod:`mpam_codegen.verify_avr`).  The firmware evaluates
+simavr (:mod:`mpam_codegen.targets.avr`).  The firmware evaluates
 
 * the forward map on a few hundred float pressures over the scene's range
   (:func:`mpam_codegen.accuracy.pressure_grid`: both ends, P_c and one float ulp either
@@ -33,14 +33,15 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import __version__
-from . import reference
-from . import scene as scene_mod
-from . import verify_avr
-from .accuracy import pressure_grid
-from .model import Model
-from .scene import Scene, SceneError
-from .tiers import TIER_NAMES, make_tier, parse_tier
+from mpam_codegen.version import __version__
+from mpam_codegen.physics import reference
+from mpam_codegen import spec as scene_mod
+from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.check.accuracy import pressure_grid
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import Scene, SceneError
+from mpam_codegen.tiers import TIER_NAMES, make_tier, parse_tier
+from mpam_codegen.pipeline import build
 
 __all__ = [
     "AvrReportError",
@@ -117,60 +118,8 @@ def bad_inverse_inputs(dl_min: float, dl_max: float) -> list[tuple[str, float]]:
             ("below DL_MIN", dl_min - 0.5 * span), ("above DL_MAX", dl_max + 0.5 * span)]
 
 
-# --------------------------------------------------------------- reference
+from mpam_codegen.physics.lookup import TINY, _branch_ladder, reference_at  # noqa: E402,F401  (re-exported)
 
-def _branch_ladder(model: Model, p_top: float, n: int = 60) -> np.ndarray:
-    """Contact pressures spread evenly in log(1 - u) up to p_top (u: position on the branch).
-
-    Fed to the reference together with the test pressures, they keep its continuation
-    in pressure on the branch where P_o rises steeply (tests/conftest.py, branch_ladder;
-    the strict xfail test_reference_continuation_stays_on_branch_thick_wall).
-    """
-    c, a = model.const, model.act
-    if not model.has_contact or p_top <= c.P_c:
-        return np.array([])
-    u_top = float((model.forward([p_top])["beta"][0] - c.beta_c) / c.delta_beta)
-    if not 0 < u_top < 1:
-        return np.array([])
-    u = -np.expm1(np.linspace(0.0, 1.0, n)[1:] * math.log1p(-u_top))
-    b = c.beta_c + u * c.delta_beta
-    dl = a.l0 * (a.k1 * np.cos(b) / c.cos_alpha - 1 + a.k2 / a.l0)
-    p = model.inverse(dl)
-    return p[np.isfinite(p) & (p > c.P_c) & (p <= p_top)]
-
-
-def reference_at(model: Model, p: Sequence[float]) -> dict[str, np.ndarray]:
-    """The mpmath reference at pressures ``p`` (same order), with the two known workarounds.
-
-    * gap = 0 (P_c = 0): the reference's 2-D Newton could not solve P = 0, nor tiny pressures
-      it reaches by continuation from there (tests/test_model_reference.py,
-      test_reference_solves_p_zero_when_gap_is_zero); every p < TINY is given the reference
-      at 5e-324, solved alone.  The outputs differ from their P = 0 values by O(p) (relative
-      ~1e-26 at most), far below float resolution.
-    * a contact ladder is solved along (see :func:`_branch_ladder`) and dropped.
-    """
-    p = np.asarray(p, float)
-    tiny = np.zeros(p.shape, bool)
-    if model.has_contact and model.const.P_c == 0.0:
-        tiny = p < TINY
-    q = p[~tiny]
-    out = {k: np.zeros(p.shape, dtype=np.int8 if k == "stage" else float)
-           for k in (*reference.FIELDS, "stage")}
-    if tiny.any():
-        r0 = reference.forward(model.act, [5e-324])
-        for k in out:
-            out[k][tiny] = r0[k][0]
-    if len(q):
-        ladder = _branch_ladder(model, float(q.max()))
-        ladder = ladder[~np.isin(ladder, q) & (ladder >= TINY)]
-        r = reference.forward(model.act, np.concatenate([q, ladder]))
-        for k in out:
-            out[k][~tiny] = r[k][: len(q)]
-    return out
-
-
-#: Below this pressure (Pa) a gap = 0 scene is given the reference at 5e-324 (see reference_at).
-TINY = 1e-20
 
 
 # ---------------------------------------------------------------- measure
@@ -221,7 +170,6 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
     ``stack_static_inverse_bytes`` (-fstack-usage chains), ``footprint`` (all of
     :func:`verify_avr.model_footprint`); the raw rows and the reference for the tests.
     """
-    from . import build  # late: build imports the emitter and CasADi code generation
 
     why = measurable(scene)
     if why is not None:
@@ -460,7 +408,7 @@ def render_report(results: Sequence[dict], versions: dict[str, str], n_grid: int
         "(`build.emit_scene`, the same code `python -m mpam_codegen build` writes).",
         f"- Compiler: avr-gcc {versions.get('avr-gcc', 'unknown')}, avr-libc "
         f"{versions.get('avr-libc', 'unknown')}, `-mmcu=atmega2560 -Os -std=c99`, linked with `-lm` "
-        "into the harness `c_harness/avr/harness.c`.",
+        "into the harness `mpam_codegen/targets/avr/harness.c`.",
         f"- Simulator: simavr {versions.get('simavr', 'unknown')}, `simavr -m atmega2560 -f {f_cpu}`.",
         "- Cycles: Timer1 at clk/1 (one count per CPU cycle) with an overflow counter, read around "
         "one call of `<name>_forward` / `<name>_inverse` made through a volatile function pointer. "

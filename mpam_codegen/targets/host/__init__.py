@@ -1,6 +1,6 @@
-"""Python driver for the generic host C harness (``c_harness/host``).
+"""Python driver for the generic host C harness (``mpam_codegen/targets/host``).
 
-The harness (``c_harness/host/harness.c``) is compiled against one generated
+The harness (``mpam_codegen/targets/host/harness.c``) is compiled against one generated
 scene (``<gen_dir>/<name>.h`` + ``<gen_dir>/<name>.c``, see ``docs/contract.md``)
 and reads one command per line:
 
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 #: Directory holding ``harness.c`` and its ``Makefile``.
-HARNESS_DIR = Path(__file__).resolve().parent.parent / "c_harness" / "host"
+HARNESS_DIR = Path(__file__).resolve().parent
 
 #: Seconds allowed for every subprocess (make / gcc / the harness).
 DEFAULT_TIMEOUT = 60.0

@@ -6,9 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import reference, verify_host
-from .model import Model, round_up
-from .scene import Scene
+from mpam_codegen.physics import reference
+from mpam_codegen.physics.lookup import reference_at
+
+from mpam_codegen.targets import host as verify_host
+from mpam_codegen.physics.model import Model, round_up
+from mpam_codegen.spec import Scene
 
 #: Grid size of MODEL.md section 9 (at least 10,001 pressures).
 GRID = 10_001
@@ -42,5 +45,5 @@ def measure_forward(scene: Scene, model: Model, gen_dir: Path, build_dir: Path,
     exe = verify_host.build_harness(scene.name, gen_dir, build_dir)
     p = pressure_grid(scene, model, n)
     rows = verify_host.as_arrays(verify_host.run_forward(exe, p))
-    ref = reference.forward(scene.actuator, p)
+    ref = reference_at(model, p)
     return errors(rows, ref, scene.outputs.fields), len(p)

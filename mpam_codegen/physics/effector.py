@@ -23,9 +23,9 @@ F2(u) = G2(v) (1 - v G1(v)), v = u / 4, G the same series).  No atan2, no
 division by the curvature: the straight pose is an ordinary point and the
 Jacobian is smooth through it.
 
-This module holds the scene format (strict, as :mod:`scene`), the
+The scene format lives in :mod:`mpam_codegen.spec.effector`; this module holds the
 kinematics as CasADi expressions, the Python model (forward, inverse) and the
-mpmath reference.  The C is emitted by :mod:`effector_build`.
+mpmath reference.  The C is emitted by :mod:`mpam_codegen.emit.effector`.
 """
 from __future__ import annotations
 
@@ -39,13 +39,15 @@ import casadi as ca
 import mpmath as mp
 import numpy as np
 
-from . import reference
-from .model import Model
-from .scene import C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt, _Validator
+from ..spec.effector import DEFAULT_PHASES, EffectorOutputs, EffectorScene  # noqa: F401
+from ..spec.scene import SceneError, _fmt
+from mpam_codegen.physics import reference
+from mpam_codegen.physics.model import Model, round_up
+import hashlib
+from mpam_codegen.physics.model import round_up
+import json
+import sys
 
-#: top-level keys of an effector scene
-_SECTIONS = {"name", "effector", "actuator", "actuators", "range", "outputs", "target"}
-DEFAULT_PHASES = (0.0, 120.0, 240.0)
 #: the tip may not turn by 2 pi or more (the backbone would wind over itself)
 THETA_BOUND = 2 * math.pi
 #: above this bound on theta (rad) the series go through the half angle
@@ -57,189 +59,6 @@ GN_MAX_ITER = 20
 GN_HALVINGS = 4
 #: Gauss-Newton damping (relative to the trace of K^T K), per real type (the Python model uses double's)
 GN_DAMP = {"double": 1e-9, "float": 1e-5}
-
-
-# ============================================================================ scene
-@dataclass(frozen=True)
-class EffectorOutputs:
-    jacobian: bool = True
-    inverse: bool = True
-
-
-@dataclass(frozen=True)
-class EffectorScene:
-    """An ``[effector]`` scene: three actuators, their geometry, one pressure range."""
-
-    name: str
-    actuators: tuple[Actuator, Actuator, Actuator]
-    offset: float
-    phases_deg: tuple[float, float, float]
-    range: Range
-    outputs: EffectorOutputs = field(default_factory=EffectorOutputs)
-    target: Target = field(default_factory=Target)
-    source: str = "<scene>"
-    shared: bool = True  # one [actuator] table for the three
-
-    kind = "effector"
-
-    @property
-    def phases(self) -> tuple[float, ...]:
-        return tuple(math.radians(p) for p in self.phases_deg)
-
-    def to_dict(self) -> dict:
-        act = lambda a: {k: getattr(a, k) for k in _ACTUATOR_KEYS}  # noqa: E731
-        d: dict = {"name": self.name,
-                   "effector": {"offset": self.offset, "phases_deg": list(self.phases_deg)},
-                   "range": {"p_min": self.range.p_min, "p_max": self.range.p_max},
-                   "outputs": {"jacobian": self.outputs.jacobian, "inverse": self.outputs.inverse},
-                   "target": {"real": self.target.real, "tier": self.target.tier,
-                              "max_error": self.target.max_error}}
-        if self.shared:
-            d["actuator"] = act(self.actuators[0])
-        else:
-            d["actuators"] = [act(a) for a in self.actuators]
-        return d
-
-    def changed(self, section: str | None = None, **changes: Any) -> "EffectorScene":
-        """A copy with keys of one section (or top-level keys) changed, validated again."""
-        data = self.to_dict()
-        if section == "actuator" and not self.shared:
-            raise ValueError("this scene has [[actuators]]: change data['actuators'][k] through to_dict()")
-        (data if section is None else data[section]).update(changes)
-        return EffectorScene.from_dict(data, source=self.source)
-
-    @staticmethod
-    def from_dict(data: Mapping[str, Any], source: str = "<dict>") -> "EffectorScene":
-        return _EffValidator(source).effector_scene(data)
-
-    # ------------------------------------------------------------------ pieces
-    def distinct(self) -> tuple[list[Actuator], tuple[int, int, int]]:
-        """The distinct actuators and, per MPAM, the index of its actuator (identical ones share code)."""
-        acts: list[Actuator] = []
-        index = []
-        for a in self.actuators:
-            if a not in acts:
-                acts.append(a)
-            index.append(acts.index(a))
-        return acts, tuple(index)  # type: ignore[return-value]
-
-    def actuator_scenes(self) -> list[Scene]:
-        """One internal single-actuator scene per distinct actuator: ``<name>_m<k>``, fields dl (+ ddl_dp)."""
-        acts, _ = self.distinct()
-        fields = ["dl", "ddl_dp"] if self.outputs.jacobian else ["dl"]
-        out = []
-        for k, a in enumerate(acts):
-            data = {"name": f"{self.name}_m{k}",
-                    "actuator": {key: getattr(a, key) for key in _ACTUATOR_KEYS},
-                    "range": {"p_min": self.range.p_min, "p_max": self.range.p_max},
-                    "outputs": {"fields": fields, "inverse": self.outputs.inverse},
-                    "target": {"real": self.target.real, "tier": self.target.tier,
-                               "max_error": self.target.max_error}}
-            where = self.source if self.shared else f"{self.source} [[actuators]] #{self.actuators.index(a) + 1}"
-            out.append(Scene.from_dict(data, source=where))
-        return out
-
-
-class _EffValidator(_Validator):
-    """The single-actuator validator, with [actuator] messages renamed for [[actuators]] entries."""
-
-    def __init__(self, source: str):
-        super().__init__(source)
-        self._act_section: str | None = None
-
-    def fail(self, where: str, msg: str) -> SceneError:
-        if self._act_section and where.startswith("[actuator]"):
-            where = self._act_section + where[len("[actuator]"):]
-        return super().fail(where, msg)
-
-    def effector_scene(self, data: Mapping[str, Any]) -> EffectorScene:
-        if not isinstance(data, Mapping):
-            raise self.fail("", "must be a TOML table")
-        unknown = sorted(set(data) - _SECTIONS)
-        if unknown:
-            raise self.fail(f"{unknown[0]}", f"is not a known key or section of an effector scene "
-                                             f"(known: {', '.join(sorted(_SECTIONS))})")
-        if "name" not in data:
-            raise self.fail("name", "is missing")
-        name = data["name"]
-        if not isinstance(name, str) or not re.fullmatch(r"[a-z][a-z0-9_]{0,27}", name) or name in C_KEYWORDS:
-            raise self.fail(f"name = {_fmt(name)}", "must be a C identifier: lower case letter, then up to 27 of "
-                                                    "a-z 0-9 _ (the actuators' code is named <name>_m0, ...), "
-                                                    "not a C keyword")
-        for sec in ("effector", "range"):
-            if sec not in data:
-                raise self.fail(f"[{sec}]", "section is missing")
-        has_one, has_many = "actuator" in data, "actuators" in data
-        if has_one == has_many:
-            raise self.fail("[actuator]", "an effector scene needs either one [actuator] table (shared by the "
-                                          "three MPAMs) or an [[actuators]] array of three, not "
-                                          + ("both" if has_one else "neither"))
-        if has_one:
-            a = self.actuator(data["actuator"])
-            acts = (a, a, a)
-        else:
-            lst = data["actuators"]
-            if not isinstance(lst, list) or len(lst) != 3:
-                n = len(lst) if isinstance(lst, list) else type(lst).__name__
-                raise self.fail("[[actuators]]", f"must be an array of exactly 3 tables, got {n}")
-            got = []
-            for k, d in enumerate(lst):
-                self._act_section = f"[[actuators]] #{k + 1}"
-                try:
-                    got.append(self.actuator(d))
-                finally:
-                    self._act_section = None
-            acts = tuple(got)
-        offset, phases = self.effector(data["effector"], acts)
-        rng = self.range(data["range"])
-        out = self.eff_outputs(data.get("outputs", {}))
-        tgt = self.target(data.get("target", {}))
-        return EffectorScene(name=name, actuators=acts, offset=offset, phases_deg=phases, range=rng,
-                             outputs=out, target=tgt, source=self.source, shared=has_one)
-
-    def effector(self, d: Mapping, acts) -> tuple[float, tuple[float, float, float]]:
-        s = "effector"
-        self.table(d, s, ("offset", "phases_deg"), ("offset",))
-        offset = self.number(s, d, "offset")
-        if offset <= 0:
-            raise self.fail(f"[{s}] offset = {_fmt(offset)}", "must be above 0 (m, distance of each MPAM's axis "
-                                                              "from the backbone axis)")
-        if offset > 1.0:
-            raise self.fail(f"[{s}] offset = {_fmt(offset)}", "must be at most 1 m")
-        ph = d.get("phases_deg", list(DEFAULT_PHASES))
-        if (not isinstance(ph, list) or len(ph) != 3
-                or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in ph)):
-            raise self.fail(f"[{s}] phases_deg = {_fmt(ph)}", "must be a list of 3 finite angles (degrees)")
-        ph = tuple(float(x) for x in ph)
-        # the MPAMs may not overlap: their axes at least r_b_j + r_b_k apart
-        for j in range(3):
-            for k in range(j + 1, 3):
-                sep = abs((ph[j] - ph[k] + 180.0) % 360.0 - 180.0)
-                dist = 2 * offset * math.sin(math.radians(sep) / 2)
-                need = acts[j].r_b + acts[k].r_b
-                if dist < need * (1 - 1e-9):
-                    raise self.fail(f"[{s}] phases_deg = {_fmt(list(ph))}",
-                                    f"puts MPAMs {j + 1} and {k + 1} {dist:.6g} m apart at offset = "
-                                    f"{_fmt(offset)} m: they would overlap (their braids need "
-                                    f"r_b + r_b = {need:.6g} m; with phases 120 deg apart the offset must be "
-                                    f"at least {need / math.sqrt(3):.6g} m)")
-        return offset, ph  # type: ignore[return-value]
-
-    def eff_outputs(self, d: Mapping) -> EffectorOutputs:
-        s = "outputs"
-        self.table(d, s, ("jacobian", "inverse"))
-        vals = {}
-        for key in ("jacobian", "inverse"):
-            v = d.get(key, True)
-            if not isinstance(v, bool):
-                raise self.fail(f"[{s}] {key} = {_fmt(v)}", "must be true or false")
-            vals[key] = v
-        return EffectorOutputs(**vals)
-
-
-def is_effector_data(data: Any) -> bool:
-    """True for a TOML table that describes an effector scene (it has an [effector] table)."""
-    return isinstance(data, Mapping) and "effector" in data
 
 
 # ============================================================================ geometry
@@ -675,7 +494,6 @@ REFERENCE_KIN_VERSION = 1
 
 def _cached_kinematics(eff: EffectorScene, dl: np.ndarray, ddl: np.ndarray, dps: int) -> dict:
     """reference_kinematics, cached on disk next to the actuator reference (``reference.cache_dir``)."""
-    import hashlib
 
     cache = reference.cache_dir()
     h = hashlib.sha256(repr((eff.offset, eff.phases_deg, [a.l0 for a in eff.actuators], dps,
@@ -695,7 +513,6 @@ def _cached_kinematics(eff: EffectorScene, dl: np.ndarray, ddl: np.ndarray, dps:
 # ============================================================================ errors
 def pressure_axis(m: EffectorModel, n: int) -> np.ndarray:
     """n pressures over the range in the scene's real type, plus each actuator's P_c and one ulp either side."""
-    from .model import round_up
 
     eff = m.eff
     dt = np.float32 if eff.target.real == "float" else np.float64
@@ -758,8 +575,6 @@ def _workspace_extent(m: EffectorModel, n: int) -> dict[str, float]:
 # ============================================================================ solve (CLI)
 def solve_cli(eff: EffectorScene, args) -> int:
     """``python -m mpam_codegen solve --scene eff3 P1 P2 P3 [P1 P2 P3 ...]``: the tip in Python."""
-    import json
-    import sys
 
     vals = list(args.pressures)
     bad = [x for x in vals if not (math.isfinite(x) and x >= 0)]

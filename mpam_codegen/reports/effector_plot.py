@@ -1,4 +1,4 @@
-"""The workspace figure of an end-effector scene: ``python -m mpam_codegen.effector_plot``.
+"""The workspace figure of an end-effector scene: ``python -m mpam_codegen.reports.effector_plot``.
 
 Writes ``<out>/<name>_workspace.png`` (default ``docs/figures/eff3_workspace.png``): the tip
 positions of the double model over a grid of pressure triples in [p_min, p_max]^3, seen in
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import effector as ef
-from . import scene as scene_mod
+from mpam_codegen.physics import effector as ef
+from mpam_codegen import spec as scene_mod
 
 
 def plot_workspace(eff: ef.EffectorScene, out_dir: Path, n: int = 15) -> Path:
@@ -78,7 +78,7 @@ def plot_workspace(eff: ef.EffectorScene, out_dir: Path, n: int = 15) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mpam_codegen.effector_plot", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m mpam_codegen.reports.effector_plot", description=__doc__)
     ap.add_argument("--scene", default="eff3")
     ap.add_argument("--out", default="docs/figures")
     args = ap.parse_args(argv)

@@ -27,6 +27,7 @@ from importlib import resources
 from string import Template
 
 import casadi as ca
+import numpy as np
 
 MATH_FUNCS = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "sqrt", "exp",
               "log", "log10", "pow", "fabs", "floor", "ceil", "fmin", "fmax", "fmod", "copysign", "erf",
@@ -38,7 +39,7 @@ _API_SUFFIXES = ("checkout", "release", "incref", "decref", "n_in", "n_out", "de
 
 
 def template(name: str) -> Template:
-    return Template(resources.files("mpam_codegen").joinpath("templates", name).read_text(encoding="utf-8"))
+    return Template(resources.files("mpam_codegen.emit").joinpath("templates", name).read_text(encoding="utf-8"))
 
 
 @dataclass
@@ -202,7 +203,6 @@ def casadi_code(functions: list[ca.Function], prefix: str, real: str, wrapper_re
 
 def c_literal(x: float, real: str) -> str:
     """An exact C literal of the real type."""
-    import numpy as np
 
     if real == "float":
         v = float(np.float32(x))

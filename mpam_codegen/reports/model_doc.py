@@ -1,7 +1,7 @@
 """docs/model.md, generated from the sympy derivation and the numeric model.
 
 ``python -m mpam_codegen docs`` calls :func:`write_model_md`.  Every formula in
-the file is ``sympy.latex`` of an expression of :mod:`mpam_codegen.derivation`
+the file is ``sympy.latex`` of an expression of :mod:`mpam_codegen.physics.derivation`
 (or of an expression built here and checked, by sympy, to equal one of them),
 and every number is computed by :class:`mpam_codegen.model.Model` or by the
 derivation evaluated at 30 digits.  Nothing is typed by hand, so a reader sees
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
-from . import derivation as dv
-from . import scene as scene_mod
-from .model import BRANCH_MIN, PY_ITERS, Model
+from mpam_codegen.physics import derivation as dv
+from mpam_codegen import spec as scene_mod
+from mpam_codegen.physics.model import BRANCH_MIN, PY_ITERS, Model
 
 #: The scene whose numbers the document shows (the paper's 60 mm MPAM).
 SCENE = "mpam60"
@@ -640,9 +640,13 @@ def _section_decisions(doc: _Doc) -> None:
     doc.p(*[f"- {t}" for t in items])
 
 
-def _section_figures(doc: _Doc) -> None:
-    from .plots import figure_names
+def figure_names(name: str) -> dict[str, str]:
+    """File names of the figures of scene ``name``, by key."""
+    return {"dl": f"{name}_fig6_dl.png", "alpha": f"{name}_fig8_9_alpha.png",
+            "thickness": f"{name}_fig10_thickness.png"}
 
+
+def _section_figures(doc: _Doc) -> None:
     doc.h(2, "9. Figures")
     doc.p(f"`python -m mpam_codegen plot --scene {SCENE} --out docs/figures` draws them in the manner of the "
           "paper's Fig. 6-10.")

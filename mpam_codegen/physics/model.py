@@ -1,6 +1,6 @@
 """The MPAM model as CasADi expressions, and its Python forward / inverse map.
 
-Built from the sympy derivation (:mod:`mpam_codegen.derivation`) with one
+Built from the sympy derivation (:mod:`mpam_codegen.physics.derivation`) with one
 scene's numbers substituted.  Stage 0 (before contact) is closed form; stage 1
 (contact) is a scalar root in the braid angle on the branch between the
 contact angle beta_c and the locking angle beta_lock (MODEL.md section 5).
@@ -26,8 +26,9 @@ import casadi as ca
 import numpy as np
 import sympy as sp
 
-from . import derivation as dv
-from .scene import FIELDS, Actuator, Scene, SceneError
+from mpam_codegen.physics import derivation as dv
+from mpam_codegen.spec import FIELDS, Actuator, Scene, SceneError
+import mpmath as mp
 
 #: Smallest |beta_c - beta_lock| (rad) that leaves a usable contact branch.
 BRANCH_MIN = 1e-7
@@ -39,7 +40,6 @@ _CA = {"sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "sqrt": ca.sqrt, "acos": ca.
 
 def round_up(x, dtype=np.float64) -> float:
     """The smallest number of ``dtype`` that is >= the high-precision value ``x``."""
-    import mpmath as mp
 
     with mp.workdps(50):
         xm = mp.mpf(str(sp.Float(x, 50)))

@@ -29,14 +29,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
-from . import __version__, emit
-from . import effector as ef
-from .scene import SceneError
+from mpam_codegen.version import __version__
 
-#: pressures per axis of the build-time error grid (every triple: 16^3 = 4,096 with the P_c points)
-GRID_N = 13
+from mpam_codegen.emit import casadi_c as emit
+from mpam_codegen.physics import effector as ef
+from mpam_codegen.emit.actuator import _fmt_err
+
 GN_DAMP = ef.GN_DAMP
 
 
@@ -265,12 +266,6 @@ def _wrapper(eff: ef.EffectorScene, m: ef.EffectorModel, kin_fwd, kin_inv) -> st
     return "\n".join(out) + "\n"
 
 
-def _fmt_err(e: float) -> str:
-    from .build import _fmt_err as f
-
-    return f(e)
-
-
 def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, errors: dict | None = None,
                   grid_size: int | None = None) -> EffectorEmitted:
     """Render <name>.h and <name>.c from the emitted actuators (pure: writes nothing)."""
@@ -280,8 +275,6 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
     if eff.outputs.jacobian:
         kin_fwd = kin
     else:
-        import casadi as ca
-
         dl = ca.SX.sym("dl", 3)
         kin_fwd = ca.Function(f"{name}_tipk", [dl], [ca.vertcat(*m.kin_expr([dl[0], dl[1], dl[2]],
                                                                             m.series_for(real)))],
@@ -383,64 +376,3 @@ def write(em: EffectorEmitted, out_dir: Path) -> list[Path]:
     return paths
 
 
-# ------------------------------------------------------------------ measure
-def reachable_targets(m: ef.EffectorModel, n: int = 7) -> np.ndarray:
-    """Tips of the double model over an n^3 grid of pressures strictly inside the box, and its corners."""
-    r = m.eff.range
-    a = np.linspace(r.p_min, r.p_max, n)
-    P = np.stack(np.meshgrid(a, a, a, indexing="ij"), axis=-1).reshape(-1, 3)
-    return m.forward(P)["tip"]
-
-
-def measure(eff: ef.EffectorScene, m: ef.EffectorModel, gen_dir: Path, build_dir: Path,
-            n: int = GRID_N) -> tuple[dict, int]:
-    """Compile <name>.c with the host harness, compare with the mpmath reference (docs/effector.md)."""
-    from . import effector_verify as ev
-
-    exe = ev.build_host(eff.name, gen_dir, build_dir)
-    P = ef.pressure_grid(m, n)
-    rows = ev.run_forward(exe, P, jacobian=eff.outputs.jacobian)
-    ref = ef.reference_forward(eff, P)
-    rest = ref["tip"][np.argmin(P.sum(axis=1))]
-    e = ef.normalized_errors(rows, ref, rest, eff.outputs.jacobian)
-    D = float(np.max(np.linalg.norm(ref["tip"] - rest, axis=1)))
-    if eff.outputs.inverse:
-        T = reachable_targets(m)
-        inv = ev.run_inverse(exe, T)
-        back = ev.run_forward(exe, inv["p"], jacobian=eff.outputs.jacobian)["tip"]
-        e["inverse"] = float(np.max(np.linalg.norm(back - T, axis=1)) / D)
-        e["inverse_n"] = len(T)
-    e["workspace"] = ef.workspace_extent(m)
-    return e, len(P)
-
-
-def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = True, log=print) -> EffectorEmitted:
-    """The effector's build: each actuator through build.build_scene, then emit, measure, write."""
-    from .build import build_scene
-
-    t0 = time.monotonic()
-    log(f"[{eff.name}] end-effector: model, geometry ...")
-    m = ef.EffectorModel(eff)
-    for sc in m.scenes:
-        if sc.actuator.model != "force-balance":
-            raise SceneError(f"{sc.source}: [actuator] model = {sc.actuator.model!r} is Python only: "
-                             "C is generated for model = \"force-balance\"")
-    with tempfile.TemporaryDirectory(prefix="mpam_eff_") as tmp:
-        tmpd = Path(tmp)
-        act_ems = []
-        for sc in m.scenes:
-            log(f"[{eff.name}] actuator {sc.name} through the single-actuator pipeline ...")
-            act_ems.append(build_scene(sc, tmpd / "act", measure=measure_errors, log=log))
-        em = emit_effector(eff, m, act_ems)
-        if measure_errors:
-            write(em, tmpd / "gen")
-            log(f"[{eff.name}] compiling with gcc and comparing with the mpmath reference ...")
-            errors, n = measure(eff, m, tmpd / "gen", tmpd / "build")
-            em = emit_effector(eff, m, act_ems, errors, n)
-    write(em, out_dir)
-    log(f"[{eff.name}] wrote {out_dir / (eff.name + '.h')}, {out_dir / (eff.name + '.c')} "
-        f"({time.monotonic() - t0:.1f} s)")
-    return em
-
-
-__all__ = ["EffectorEmitted", "emit_effector", "build_effector", "write", "measure", "localize", "inline_actuator"]
