@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mpam_codegen.physics import reference
+from mpam_codegen.physics import lookup, reference
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import FIELDS, Scene, load
 
@@ -71,8 +71,8 @@ def branch_ladder(m: Model, p_top: float, n: int = 60) -> np.ndarray:
 
 
 def reference_at(m: Model, p: np.ndarray) -> dict[str, np.ndarray]:
-    """The mpmath reference at pressures ``p`` (same order)."""
-    return reference.forward(m.act, np.asarray(p, float))
+    """The mpmath reference at pressures ``p`` (same order): the package's one lookup."""
+    return lookup.reference_at(m, np.asarray(p, float))
 
 
 def errors(y: dict, r: dict, fields=FIELDS) -> dict[str, float]:
