@@ -16,7 +16,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "mpam_codegen"
 
 #: the floors, bottom first; ``version`` is the ground every floor may stand on
-STAGES = ("version", "spec", "physics", "targets", "tiers", "emit", "check", "pipeline", "reports", "cli",
+STAGES = ("version", "spec", "physics", "calibrate", "targets", "tiers", "emit", "check", "pipeline", "reports", "cli",
           "__main__")
 OPTIONAL = ("matplotlib", "scipy")
 
