@@ -1,47 +1,71 @@
-"""Command line: ``python -m mpam_codegen <command>``."""
+"""Command line: ``python -m mpam_codegen <command>``.
+
+Every failure of a command is one line on stderr, ``error: ...``, and exit status 2 (a
+Ctrl-C: ``error: interrupted``, 130); argparse's own usage errors are printed as argparse
+prints them.  An unexpected exception is one line too, ``error: internal error: ...``; its
+traceback is printed only when ``MPAM_CODEGEN_DEBUG`` is set (to anything but ``0``).
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
+import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 from mpam_codegen import spec as scene_mod
 from mpam_codegen.spec import FIELDS, SceneError
+from mpam_codegen.spec.scene import _fmt
 from mpam_codegen.physics.model import Model
 import numpy as np
-from mpam_codegen.physics.effector import solve_cli
+from mpam_codegen.physics.effector import EffectorModel
+from mpam_codegen.physics.reference import ReferenceError as MpmathReferenceError
+from mpam_codegen.targets.avr import AvrError
+from mpam_codegen.targets.host import HarnessError
+from mpam_codegen.check.effector import EffectorHarnessError
 from mpam_codegen.reports.plots import plot_scene
 from mpam_codegen.reports.model_doc import write_model_md
 from mpam_codegen.pipeline.build import build_scenes
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 
+#: errors a command raises for a reason the user can act on: printed as their message
+KNOWN_ERRORS = (SceneError, HarnessError, AvrError, EffectorHarnessError, MpmathReferenceError,
+                subprocess.CalledProcessError, subprocess.TimeoutExpired, ValueError)
 
-def _scene_and_model(spec: str):
 
-    sc = scene_mod.load(spec)
-    return sc, Model(sc)
+def _in_range(sc, pressures, extrapolate: bool) -> list[bool]:
+    """Per pressure, whether it lies in the scene's [range]; refused (ValueError) unless ``extrapolate``."""
+    bad = [x for x in pressures if not (math.isfinite(x) and x >= 0)]
+    if bad:
+        raise ValueError(f"solve: pressures must be finite and >= 0 Pa, got {_fmt(bad[0])}")
+    r = sc.range
+    ok = [r.p_min <= x <= r.p_max for x in pressures]
+    if not all(ok) and not extrapolate:
+        out = [x for x, k in zip(pressures, ok) if not k]
+        more = f" (and {len(out) - 1} more)" if len(out) > 1 else ""
+        raise ValueError(f"solve: pressure {_fmt(out[0])} Pa{more} is outside the range of {sc.source}, "
+                         f"[range] p_min = {_fmt(r.p_min)} to p_max = {_fmt(r.p_max)} Pa; "
+                         "give --extrapolate to evaluate the model there anyway")
+    return ok
 
 
 def cmd_solve(args) -> int:
-    # --- effector branch: `solve --scene eff3 P1 P2 P3 [...]` prints the tip (mpam_codegen/effector.py)
-    sc0 = scene_mod.load(args.scene)
-    if getattr(sc0, "kind", None) == "effector":
-
-        return solve_cli(sc0, args)
-    # --- end effector branch
-    sc, m = _scene_and_model(args.scene)
-
+    sc = scene_mod.load(args.scene)
+    if getattr(sc, "kind", None) == "effector":
+        return solve_effector(sc, args)
+    ok = _in_range(sc, args.pressures, args.extrapolate)
+    m = Model(sc)
     p = np.array(args.pressures, dtype=float)
-    bad = [x for x in args.pressures if not (math.isfinite(x) and x >= 0)]
-    if bad:
-        print(f"solve: pressures must be finite and >= 0 Pa, got {bad[0]!r}", file=sys.stderr)
-        return 2
     r = m.forward(p)
     rows = [{"p_i": float(p[i]), **{k: float(r[k][i]) for k in FIELDS}, "stage": int(r["stage"][i])}
             for i in range(len(p))]
+    if args.extrapolate:
+        for row, k in zip(rows, ok):
+            row["in_range"] = k
     if args.json:
         json.dump(rows, sys.stdout)
         sys.stdout.write("\n")
@@ -50,11 +74,44 @@ def cmd_solve(args) -> int:
     print(f"scene {sc.name} ({sc.source}): P_c = {c.P_c:.6g} Pa, beta_c = {math.degrees(c.beta_c):.6f} deg"
           + (f", beta_lock = {math.degrees(c.beta_lock):.6f} deg" if c.beta_lock is not None else ""))
     head = ["p_i [Pa]", "dl [mm]", "beta [deg]", "dr [um]", "p_o [Pa]", "ddl_dp [mm/MPa]", "dbeta_dp [deg/MPa]", "stage"]
+    head += ["in range"] if args.extrapolate else []
     print("  ".join(f"{h:>18}" for h in head))
     for row in rows:
         vals = [row["p_i"], row["dl"] * 1e3, math.degrees(row["beta"]), row["dr"] * 1e6, row["p_o"],
                 row["ddl_dp"] * 1e9, math.degrees(row["dbeta_dp"]) * 1e6]
-        print("  ".join(f"{v:>18.10g}" for v in vals) + f"  {row['stage']:>18d}")
+        print("  ".join(f"{v:>18.10g}" for v in vals) + f"  {row['stage']:>18d}"
+              + (f"  {'yes' if row['in_range'] else 'NO':>18}" if args.extrapolate else ""))
+    return 0
+
+
+def solve_effector(eff, args) -> int:
+    """``python -m mpam_codegen solve --scene eff3 P1 P2 P3 [P1 P2 P3 ...]``: the tip in Python."""
+    vals = list(args.pressures)
+    if len(vals) % 3:
+        raise ValueError(f"solve: scene {eff.name} is an end-effector: give pressures in triples P1 P2 P3 "
+                         f"(got {len(vals)} numbers)")
+    ok = _in_range(eff, vals, args.extrapolate)
+    m = EffectorModel(eff)
+    P = np.array(vals, float).reshape(-1, 3)
+    r = m.forward(P)
+    rows = [{"p": P[i].tolist(), "tip": r["tip"][i].tolist(), "J": r["J"][i].tolist(), "dl": r["dl"][i].tolist()}
+            for i in range(len(P))]
+    if args.extrapolate:
+        for i, row in enumerate(rows):
+            row["in_range"] = all(ok[3 * i: 3 * i + 3])
+    if args.json:
+        json.dump(rows, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    print(f"scene {eff.name} ({eff.source}): end-effector, offset = {eff.offset:g} m, phases = "
+          f"{', '.join(f'{x:g}' for x in eff.phases_deg)} deg")
+    head = ["p1 [kPa]", "p2 [kPa]", "p3 [kPa]", "x [mm]", "y [mm]", "z [mm]", "dl1 [mm]", "dl2 [mm]", "dl3 [mm]"]
+    head += ["in range"] if args.extrapolate else []
+    print("  ".join(f"{h:>12}" for h in head))
+    for row in rows:
+        v = [x / 1e3 for x in row["p"]] + [x * 1e3 for x in row["tip"]] + [x * 1e3 for x in row["dl"]]
+        print("  ".join(f"{x:>12.7g}" for x in v)
+              + (f"  {'yes' if row['in_range'] else 'NO':>12}" if args.extrapolate else ""))
     return 0
 
 
@@ -107,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("solve", help="evaluate the forward map and Jacobian in Python")
     s.add_argument("--scene", required=True, help="scene file or shipped name")
     s.add_argument("--json", action="store_true", help="print a JSON list, one object per pressure")
+    s.add_argument("--extrapolate", action="store_true",
+                   help="evaluate pressures outside the scene's [range] too, marking each row (in_range)")
     s.add_argument("pressures", nargs="+", type=float, metavar="P", help="pressures, Pa")
     s.set_defaults(func=cmd_solve)
 
@@ -132,11 +191,72 @@ def main(argv: list[str] | None = None) -> int:
     bn.add_argument("--quick", action="store_true", help="small grids and few repeats (a smoke test)")
     bn.set_defaults(func=cmd_bench)
 
-    args = ap.parse_args(argv)
+    args = ap.parse_args(argv)  # a usage error: argparse prints it and exits 2
+    return run(args.func, args)
+
+
+def _debug() -> bool:
+    return os.environ.get("MPAM_CODEGEN_DEBUG", "") not in ("", "0")
+
+
+def _say(msg: str) -> None:
+    """``error: <msg>`` as one line (a message of several lines: its first, the rest with MPAM_CODEGEN_DEBUG)."""
+    lines = [ln for ln in str(msg).splitlines() if ln.strip()] or [type(msg).__name__]
+    first = lines[0]
+    if len(lines) > 1:
+        first += (f" ({len(lines) - 1} more lines below)" if _debug()
+                  else f" ({len(lines) - 1} more lines: set MPAM_CODEGEN_DEBUG=1 to see them)")
+    print(f"error: {first}", file=sys.stderr, flush=True)
+    if len(lines) > 1 and _debug():
+        print("\n".join(lines[1:]), file=sys.stderr, flush=True)
+
+
+def _os_message(exc: OSError) -> str:
+    reason = exc.strerror or str(exc)
+    if exc.filename is None:
+        return reason
+    if getattr(exc, "filename2", None) is not None:
+        return f"{exc.filename} -> {exc.filename2}: {reason}"
+    return f"{exc.filename}: {reason}"
+
+
+def run(func, *args) -> int:
+    """``func(*args)`` as a command: its return code, or one ``error:`` line and 2 (130 for Ctrl-C)."""
     try:
-        return args.func(args)
-    except SceneError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        code = func(*args)
+        sys.stdout.flush()  # a closed pipe shows up here, not at interpreter exit
+        return code
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr, flush=True)
+        return 130
+    except BrokenPipeError:
+        # stdout went away (``solve ... | head``): say so once; no flush of stdout at exit
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        _say("standard output was closed (broken pipe)")
+        return 2
+    except KNOWN_ERRORS as exc:
+        if _debug():
+            traceback.print_exc()
+        if isinstance(exc, subprocess.CalledProcessError):
+            _say(f"{' '.join(map(str, exc.cmd)) if isinstance(exc.cmd, (list, tuple)) else exc.cmd}: "
+                 f"exited with status {exc.returncode}")
+        else:
+            _say(str(exc) or type(exc).__name__)
+        return 2
+    except OSError as exc:
+        if _debug():
+            traceback.print_exc()
+        _say(_os_message(exc))
+        return 2
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        if _debug():
+            traceback.print_exc()
+        msg = " ".join(str(exc).split()) or "(no message)"
+        print(f"error: internal error: {type(exc).__name__}: {msg} (set MPAM_CODEGEN_DEBUG=1 for the traceback)",
+              file=sys.stderr, flush=True)
         return 2
 
 

@@ -250,7 +250,8 @@ def test_cli_solve_json_on_unseen_scene(name, tmp_path, mt):
     m = mt.model_of(Scene.from_dict(data, source=str(path)))
     p = mt.grid(m, 0.0, 1.5e6, 41, (1e7, 1e8))
     p = np.unique(np.concatenate([p, mt.branch_ladder(m, 1e8, 30)]))
-    cmd = [sys.executable, "-m", "mpam_codegen", "solve", "--scene", str(path), "--json", *map(repr, p.tolist())]
+    cmd = [sys.executable, "-m", "mpam_codegen", "solve", "--scene", str(path), "--json", "--extrapolate",  # up to 1e8 Pa
+           *map(repr, p.tolist())]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)

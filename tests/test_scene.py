@@ -128,7 +128,7 @@ def test_with_actuator_revalidates(mpam60):
 MESSAGES = [
     # (section, key, value, substrings the message must hold)
     ("actuator", "nu", 0.0, ["[actuator] nu = 0 ", "(0, 0.5]"]),
-    ("actuator", "nu", 0.5000001, ["[actuator] nu = 0.5 ", "(0, 0.5]"]),
+    ("actuator", "nu", 0.5000001, ["[actuator] nu = 0.5000001 ", "(0, 0.5]"]),  # never rounded to 0.5
     ("actuator", "nu", -0.3, ["[actuator] nu = -0.3", "(0, 0.5]"]),
     ("actuator", "alpha_deg", 0.0, ["[actuator] alpha_deg = 0 ", "[0.5, 89.5] degrees"]),
     ("actuator", "alpha_deg", 90.0, ["[actuator] alpha_deg = 90 ", "[0.5, 89.5] degrees"]),
@@ -136,9 +136,9 @@ MESSAGES = [
     ("actuator", "alpha_deg", 0.4, ["[actuator] alpha_deg = 0.4 ", "[0.5, 89.5] degrees"]),
     ("actuator", "alpha_deg", 89.6, ["[actuator] alpha_deg = 89.6 ", "[0.5, 89.5] degrees"]),
     ("actuator", "E", 0.0, ["[actuator] E = 0 ", "[1e3, 1e12] Pa"]),
-    ("actuator", "E", -1e6, ["[actuator] E = -1e+06", "[1e3, 1e12] Pa"]),
-    ("actuator", "E", 5e-324, ["[actuator] E = 4.94066e-324", "[1e3, 1e12] Pa"]),
-    ("actuator", "E", 1e13, ["[actuator] E = 1e+13", "[1e3, 1e12] Pa"]),
+    ("actuator", "E", -1e6, ["[actuator] E = -1000000 ", "[1e3, 1e12] Pa"]),
+    ("actuator", "E", 5e-324, ["[actuator] E = 5e-324 ", "[1e3, 1e12] Pa"]),
+    ("actuator", "E", 1e13, ["[actuator] E = 10000000000000 ", "[1e3, 1e12] Pa"]),
     ("actuator", "E", 10**400, ["[actuator] E ", "too large for a double"]),
     ("actuator", "E", "0.9e6", ["[actuator] E = '0.9e6'", "must be a number"]),
     ("actuator", "E", True, ["[actuator] E = True", "must be a number"]),
@@ -160,7 +160,7 @@ MESSAGES = [
     ("actuator", "k2", -0.1, ["[actuator] k2 = -0.1 ", "[-l0, l0] = [-0.06, 0.06] m"]),
     ("actuator", "model", "printed", ["[actuator] model = 'printed'", "force-balance, seed-printed"]),
     ("range", "p_max", 0.0, ["[range] p_max = 0 ", "above p_min = 0"]),
-    ("range", "p_max", 2e9, ["[range] p_max = 2e+09", f"at most {P_MAX_BOUND:g}"]),
+    ("range", "p_max", 2e9, ["[range] p_max = 2000000000 ", f"at most {P_MAX_BOUND:g}"]),
     ("range", "p_min", -1.0, ["[range] p_min = -1 ", "at least 0"]),
     ("range", "p_min", 800e3, ["[range] p_max = 800000 ", "above p_min = 800000"]),
     ("range", "p_min", 1e-6, ["[range] p_min = 1e-06 ", "0 or at least 1e-3 Pa"]),

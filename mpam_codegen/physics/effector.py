@@ -45,8 +45,6 @@ from mpam_codegen.physics import reference
 from mpam_codegen.physics.model import Model, round_up
 import hashlib
 from mpam_codegen.physics.model import round_up
-import json
-import sys
 
 #: the tip may not turn by 2 pi or more (the backbone would wind over itself)
 THETA_BOUND = 2 * math.pi
@@ -570,38 +568,6 @@ def _workspace_extent(m: EffectorModel, n: int) -> dict[str, float]:
             "displacement_max": float(np.max(np.linalg.norm(tip - rest, axis=1))),
             "one_full_lateral": float(math.hypot(one[0], one[1])), "one_full_z": float(one[2]),
             "rest_z": float(rest[2]), "theta_max": m.theta_max}
-
-
-# ============================================================================ solve (CLI)
-def solve_cli(eff: EffectorScene, args) -> int:
-    """``python -m mpam_codegen solve --scene eff3 P1 P2 P3 [P1 P2 P3 ...]``: the tip in Python."""
-
-    vals = list(args.pressures)
-    bad = [x for x in vals if not (math.isfinite(x) and x >= 0)]
-    if bad:
-        print(f"solve: pressures must be finite and >= 0 Pa, got {bad[0]!r}", file=sys.stderr)
-        return 2
-    if len(vals) % 3:
-        print(f"solve: scene {eff.name} is an end-effector: give pressures in triples P1 P2 P3 "
-              f"(got {len(vals)} numbers)", file=sys.stderr)
-        return 2
-    m = EffectorModel(eff)
-    P = np.array(vals, float).reshape(-1, 3)
-    r = m.forward(P)
-    rows = [{"p": P[i].tolist(), "tip": r["tip"][i].tolist(), "J": r["J"][i].tolist(), "dl": r["dl"][i].tolist()}
-            for i in range(len(P))]
-    if args.json:
-        json.dump(rows, sys.stdout)
-        sys.stdout.write("\n")
-        return 0
-    print(f"scene {eff.name} ({eff.source}): end-effector, offset = {eff.offset:g} m, phases = "
-          f"{', '.join(f'{x:g}' for x in eff.phases_deg)} deg")
-    head = ["p1 [kPa]", "p2 [kPa]", "p3 [kPa]", "x [mm]", "y [mm]", "z [mm]", "dl1 [mm]", "dl2 [mm]", "dl3 [mm]"]
-    print("  ".join(f"{h:>12}" for h in head))
-    for row in rows:
-        v = [x / 1e3 for x in row["p"]] + [x * 1e3 for x in row["tip"]] + [x * 1e3 for x in row["dl"]]
-        print("  ".join(f"{x:>12.7g}" for x in v))
-    return 0
 
 
 __all__ = ["EffectorScene", "EffectorOutputs", "EffectorModel", "Geometry", "geometry", "is_effector_data",

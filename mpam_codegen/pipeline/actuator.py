@@ -19,6 +19,7 @@ import numpy as np
 
 from mpam_codegen.version import __version__
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write
+from mpam_codegen.pipeline.files import write_files, write_pair
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import FIELDS, Scene, SceneError, load
 from mpam_codegen.tiers import Tier, make_tier
@@ -174,9 +175,7 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
         hit = cache / key
         h, c = hit / f"{scene.name}.h", hit / f"{scene.name}.c"
         if h.is_file() and c.is_file():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(h, out_dir / h.name)
-            shutil.copyfile(c, out_dir / c.name)
+            write_files(out_dir, [(h.name, h.read_text(encoding="utf-8")), (c.name, c.read_text(encoding="utf-8"))])
             log(f"[{scene.name}] unchanged since the last build (cache {key[:12]}): wrote {out_dir / h.name}, "
                 f"{out_dir / c.name}")
             meta = json.loads((hit / "meta.json").read_text()) if (hit / "meta.json").is_file() else {}
@@ -207,16 +206,16 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
                         f"{n} pressures against the mpmath reference); choose tier = \"auto\" or \"newton\", "
                         "or raise max_error")
                 em = emit_scene(scene, model, tier, errors, n)
-    write(em, out_dir)
+    write_pair(em, out_dir)
     if key is not None:
+        tmp = cache / f"{key}.{os.getpid()}.tmp"
         try:
-            tmp = cache / f"{key}.{os.getpid()}.tmp"
-            write(em, tmp)
             info = {k: v for k, v in em.tier.info.items() if isinstance(v, (int, float, str))}
-            (tmp / "meta.json").write_text(json.dumps({"tier": em.tier.name, "info": info, "errors": em.errors}))
+            meta = json.dumps({"tier": em.tier.name, "info": info, "errors": em.errors})
+            write_files(tmp, [(f"{scene.name}.h", em.header), (f"{scene.name}.c", em.source), ("meta.json", meta)])
             os.replace(tmp, cache / key)
         except OSError:
-            pass  # an unwritable cache only costs time
+            shutil.rmtree(tmp, ignore_errors=True)  # an unwritable cache (or one another build filled) only costs time
     log(f"[{scene.name}] wrote {out_dir / (scene.name + '.h')}, {out_dir / (scene.name + '.c')} "
         f"({time.monotonic() - t0:.1f} s)")
     return em

@@ -8,6 +8,7 @@ from pathlib import Path
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write  # noqa: F401
 from mpam_codegen.pipeline import actuator
 from mpam_codegen.pipeline.effector import build_effector
+from mpam_codegen.pipeline.files import output_folder
 from mpam_codegen.spec import EffectorScene, SceneError, load
 
 
@@ -19,9 +20,14 @@ def build_scene(scene, out_dir: Path, measure: bool = True, log=print):
 
 
 def build_scenes(specs, out_dir: Path, check: bool = False, verbose: bool = True) -> list[Emitted]:
+    """Build every scene into ``out_dir``, each pair written atomically (pipeline/files.py): a scene
+    whose build fails leaves its previous pair byte-identical.  ``check``: write nothing, raise
+    SceneError naming every file that differs from a fresh build."""
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if verbose else (lambda s: None)
     scenes = [load(s) for s in specs]
     if not check:
+        # refused before any build work: --out that is a file, a folder that cannot be created or written
+        output_folder(out_dir)
         return [build_scene(sc, out_dir, log=log) for sc in scenes]
     with tempfile.TemporaryDirectory(prefix="mpam_check_") as tmp:
         fresh = Path(tmp)

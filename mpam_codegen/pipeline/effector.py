@@ -11,6 +11,7 @@ from mpam_codegen.check import effector as ev
 from mpam_codegen.emit.effector import EffectorEmitted, emit_effector, write
 from mpam_codegen.physics import effector as ef
 from mpam_codegen.pipeline.actuator import build_scene
+from mpam_codegen.pipeline.files import write_pair
 from mpam_codegen.spec import SceneError
 
 #: pressures per axis of the build-time error grid (every triple: 16^3 = 4,096 with the P_c points)
@@ -67,7 +68,7 @@ def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = 
             log(f"[{eff.name}] compiling with gcc and comparing with the mpmath reference ...")
             errors, n = measure(eff, m, tmpd / "gen", tmpd / "build")
             em = emit_effector(eff, m, act_ems, errors, n)
-    write(em, out_dir)
+    write_pair(em, out_dir)
     log(f"[{eff.name}] wrote {out_dir / (eff.name + '.h')}, {out_dir / (eff.name + '.c')} "
         f"({time.monotonic() - t0:.1f} s)")
     return em

@@ -6,7 +6,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from mpam_codegen.spec.scene import C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt, _Validator
+from mpam_codegen.spec.scene import C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt, _fmt_bound, _Validator
 
 #: top-level keys of an effector scene
 _SECTIONS = {"name", "effector", "actuator", "actuators", "range", "outputs", "target"}
@@ -171,11 +171,12 @@ class _EffValidator(_Validator):
                 dist = 2 * offset * math.sin(math.radians(sep) / 2)
                 need = acts[j].r_b + acts[k].r_b
                 if dist < need * (1 - 1e-9):
+                    shown = _fmt_bound(dist, need)  # the two printed on the sides they are on
                     raise self.fail(f"[{s}] phases_deg = {_fmt(list(ph))}",
-                                    f"puts MPAMs {j + 1} and {k + 1} {dist:.6g} m apart at offset = "
+                                    f"puts MPAMs {j + 1} and {k + 1} {shown} m apart at offset = "
                                     f"{_fmt(offset)} m: they would overlap (their braids need "
-                                    f"r_b + r_b = {need:.6g} m; with phases 120 deg apart the offset must be "
-                                    f"at least {need / math.sqrt(3):.6g} m)")
+                                    f"r_b + r_b = {_fmt_bound(need, float(shown))} m; with phases 120 deg apart "
+                                    f"the offset must be at least {_fmt_bound(need / math.sqrt(3), offset)} m)")
         return offset, ph  # type: ignore[return-value]
 
     def eff_outputs(self, d: Mapping) -> EffectorOutputs:

@@ -118,11 +118,31 @@ _SECTIONS = {"name", "actuator", "range", "outputs", "target"}
 
 
 def _fmt(v: Any) -> str:
+    """A value as given: numbers in their shortest round-trip form, strings quoted.
+
+    ``float(_fmt(x)) == x`` for every finite float, so ``nu = 0.5000001`` is never shown as
+    ``0.5`` beside "must lie in (0, 0.5]".  Floats as ``repr``, except that an integral one
+    below 1e16 drops its ``.0`` (``800000``, ``0``: as an integer given in the file reads);
+    ints as they are.
+    """
     if isinstance(v, float):
-        return f"{v:.6g}"
+        if v.is_integer() and abs(v) < 1e16 and not (v == 0 and math.copysign(1.0, v) < 0):  # -0.0 stays
+            return str(int(v))
+        return repr(v)
     if isinstance(v, str):
         return repr(v)
     return str(v)
+
+
+def _fmt_bound(bound: float, value: float) -> str:
+    """A bound derived from other values (``r_b - gap``): as few digits (at least 6) as keep it
+    on the same side of ``value`` as it is, so a value that breaks it never reads as meeting it."""
+    for k in range(6, 18):
+        s = f"{bound:.{k}g}"
+        b = float(s)
+        if (b < value) == (bound < value) and (b > value) == (bound > value):
+            return s
+    return repr(bound)
 
 
 class _Validator:
@@ -201,14 +221,18 @@ class _Validator:
         if not 0 <= n["gap"] < n["r_b"]:
             raise self.fail(f"[{s}] gap = {_fmt(n['gap'])}", f"must lie in [0, r_b = {_fmt(n['r_b'])})")
         if 0 < n["gap"] < 1e-9 * n["r_b"]:
-            raise self.fail(f"[{s}] gap = {_fmt(n['gap'])}", f"must be 0 or at least 1e-9 r_b = {_fmt(1e-9 * n['r_b'])} m")
+            raise self.fail(f"[{s}] gap = {_fmt(n['gap'])}",
+                            f"must be 0 or at least 1e-9 r_b = {_fmt_bound(1e-9 * n['r_b'], n['gap'])} m")
         r_o = n["r_b"] - n["gap"]
         if n["r_i"] <= 0:
             raise self.fail(f"[{s}] r_i = {_fmt(n['r_i'])}", "must be above 0 (m)")
         if n["r_i"] >= r_o * (1 - 1e-6):
-            raise self.fail(f"[{s}] r_i = {_fmt(n['r_i'])}", f"must be below r_b - gap = {_fmt(r_o)} (the tube's outer radius)")
+            below = f"must be below r_b - gap = {_fmt_bound(r_o, n['r_i'])} (the tube's outer radius)"
+            if n["r_i"] < r_o:  # below it, but by less than the wall the model needs
+                below += f" by at least 1e-6 of it, below {_fmt_bound(r_o * (1 - 1e-6), n['r_i'])}"
+            raise self.fail(f"[{s}] r_i = {_fmt(n['r_i'])}", below)
         if n["r_i"] < r_o * 1e-4:
-            raise self.fail(f"[{s}] r_i = {_fmt(n['r_i'])}", f"must be at least 1e-4 (r_b - gap) = {_fmt(r_o * 1e-4)}: the bore must be open")
+            raise self.fail(f"[{s}] r_i = {_fmt(n['r_i'])}", f"must be at least 1e-4 (r_b - gap) = {_fmt_bound(r_o * 1e-4, n['r_i'])}: the bore must be open")
         if not 0.5 <= n["alpha_deg"] <= 89.5:
             raise self.fail(f"[{s}] alpha_deg = {_fmt(n['alpha_deg'])}", "must lie in [0.5, 89.5] degrees "
                             "(the braid angle from the axis; 0 and 90 are degenerate)")
