@@ -14,6 +14,7 @@ import sympy as sp
 from ..physics import derivation as dv
 from ..physics.model import Model
 from ..spec import Scene
+from ..targets.avr.cost import CYCLES as AVR_CYCLES
 from .base import Tier, _select, _stage0_fun
 
 @dataclass(frozen=True)
@@ -194,12 +195,9 @@ class Guess:
         return g
 
 
-#: AVR cycle costs of float operations (simavr, avr-gcc 5.4): used to choose the guess degree.
-AVR_COST = {"mul": 155, "add": 100, "div": 500, "cmp": 80}
-
-
-def _est_cycles(guess_degree: int, iters: int) -> int:
-    c = AVR_COST
+def _est_cycles(guess_degree: int, iters: int) -> float:
+    """AVR cycles of the guess and the Newton steps (the AVR's cost table): to choose the guess degree."""
+    c = AVR_CYCLES
     guess = (2 * guess_degree) * (c["mul"] + c["add"]) + c["div"] + c["mul"]
     step = 11 * (c["mul"] + c["add"]) + c["div"] + 4 * c["cmp"] + 4 * c["add"]
     return guess + iters * step

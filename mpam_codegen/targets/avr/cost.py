@@ -1,0 +1,104 @@
+"""The ATmega2560's cost table: CPU cycles per operation class of the emitted float code.
+
+Used by the static cost model (:mod:`mpam_codegen.check.cost`): ``tier = "auto"`` ranks its
+candidates for float scenes by operation counts times these figures, without a compiler
+or a simulator.
+
+How the figures were measured (``tools/avr_cost_calibrate.py``, rerun it after changing
+the compiler, its flags, the templates or CasADi):
+
+* avr-gcc 5.4.0 with avr-libc 2.0.0 (Debian gcc-avr 1:5.4.0+Atmel3.6.2-3), ``-mmcu=atmega2560
+  -Os -std=c99``, linked with ``-lm`` (avr-libc's float routines); simavr 1.6, ``-m
+  atmega2560 -f 16000000``; cycles counted by this package's AVR harness (Timer1 around one
+  call of ``<name>_forward`` / ``<name>_inverse``, the empty call subtracted).
+* Each calibration kernel is a synthetic contact stage put into a real scene (mpam60's
+  wrapper, through ``emit.actuator.emit_scene``, CasADi's code generation and the same
+  cleanup as a generated scene): a chain of 32 operations of one class, each operating on
+  the previous result and a constant or a variable (additions of operands 1e-8 .. 10 times
+  apart, log-uniform, because one addition costs 90 to 185 cycles depending on the
+  alignment shift and the tiers' Horner sums see all of that range, tiny terms near the
+  contact point; multiplications and divisions by 0.1 .. 10; square roots of 0.1 .. 3; acos
+  of -0.95 .. 0.95; ...); surrogate fits of K = 16 .. 64 pieces of degree 2 .. 8 with random
+  coefficients falling off with the order, alone and two or four in one stage (sharing their
+  pieces or not); empty kernels (1 and 6 output fields, one and both stages) and an inverse
+  around an empty contact-branch solve.  37 kernels in all.
+* Every kernel ran at 24 pressures of the contact stage (72 kPa .. 800 kPa).  The model's own
+  operation counts of the kernels (``check.cost.stage_counts`` / ``inverse_counts``) and each
+  kernel's cycles *at its dearest input* were solved for these figures by non-negative least
+  squares on the relative residuals: a worst-case table.  Every kernel is reproduced within
+  8 % (the addition chain -7.9 %, four surrogate fits in one stage +5.3 %, the rest within
+  5 %).
+
+So the figures are costs in the emitted code's context (operand set-up and the spills of
+CasADi's work variables included), not the routines' bare cycle counts.
+
+``tiers.newton`` reads ``mul``, ``add``, ``div`` and ``cmp`` to choose its first guess's
+degree: recalibrating can change the newton tier's generated C (the figures above leave
+every choice of the tests' scenes as it was with the earlier rough figures).
+
+Classes (``check.cost.OP_CLASS`` maps CasADi's operations onto them):
+
+========== ===================================================================
+forward    ``<name>_forward``'s fixed cost: range check, the struct pointers, the
+           call of the stage function and its frame, reading the input
+inverse    ``<name>_inverse``'s fixed cost: finiteness and range checks, the call,
+           clamping the result
+output     one output field written (``if (res[i]) res[i][0] = x``, the wrapper's
+           ``res[i] = &out->field``)
+add        float addition or subtraction (``__addsf3``, ``__subsf3``)
+twice      ``2*x`` (CasADi's OP_TWICE)
+mul        float multiplication (``__mulsf3``; also ``casadi_sq``)
+div        float division (``__divsf3``)
+neg, fabs  sign-bit operations (inline)
+cmp        float comparison to a 0/1 float (``__ltsf2`` ...); also the wrapper's stage
+           test ``p >= P_C`` and the inverse's piece test
+logic      ``!``, ``&&``, ``||`` on 0/1 floats (folded into the comparisons)
+select     ``c ? x : 0`` (CasADi's if_else_zero; both sides of an if_else are computed)
+fminmax    ``casadi_fmin`` / ``casadi_fmax`` (``fminf`` / ``fmaxf``)
+sqrt ...   avr-libc's ``sqrtf``, ``sinf``, ``cosf``, ``asinf``, ``acosf``, ``atanf``,
+           ``atan2f``, ``expf``, ``logf``
+sur_locate surrogate, per distinct set of pieces (fits on the same interval and K share
+           it: the compiler computes it once): ``(p - a) * scale``, the float-to-int
+           conversion and back, the clamp
+sur_row    surrogate, per fitted field: the row's address and its top coefficient read
+           from program memory (``pgm_read_float``); the fit puts it at 0, within the
+           variation of the other figures
+sur_step   surrogate: one Horner step of the value, ``v = v * u + c[i]`` with ``c[i]``
+           read from program memory
+sur_dstep  surrogate: one Horner step of the derivative, ``d = d * u + v``
+========== ===================================================================
+"""
+from __future__ import annotations
+
+#: cycles per operation class (ATmega2560, avr-gcc 5.4 -Os, avr-libc 2.0, simavr 1.6)
+CYCLES: dict[str, float] = {
+    "forward": 155,
+    "inverse": 361,
+    "output": 38,
+    "add": 131,
+    "twice": 92,
+    "mul": 148,
+    "div": 493,
+    "neg": 1,
+    "fabs": 0,
+    "cmp": 40,
+    "logic": 11,
+    "select": 18,
+    "fminmax": 41,
+    "sqrt": 459,
+    "sin": 1805,
+    "cos": 1809,
+    "asin": 1134,
+    "acos": 2612,
+    "atan": 2683,
+    "atan2": 3037,
+    "exp": 2275,
+    "log": 2491,
+    "sur_locate": 609,
+    "sur_row": 0,
+    "sur_step": 305,
+    "sur_dstep": 256,
+}
+
+#: what the figures count
+UNIT = "AVR cycles"
