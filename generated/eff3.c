@@ -25,9 +25,9 @@
  *   contact   P_c = 60213.5559 Pa, beta_c = 0.628313386 rad, beta_lock = 0.95535346 rad
  *   tier      surrogate (contact stage: dl+ddl_dp 64 pieces x degree 3; coefficients in program
  *             memory on the AVR)
- *             auto chose surrogate: 2692 AVR cycles worst case (median 2385), max normalized error
- *             4.6e-07 <= max_error 2e-06; also met the budget: newton: 17190 AVR cycles worst case
- *             (median 16550), error 4.9e-07
+ *             auto chose surrogate: estimated 2,500 AVR cycles worst case (static cost model;
+ *             measured figures: docs/avr.md), max normalized error 4.6e-07 <= max_error 2e-06; also
+ *             met the budget: newton: estimated 16,700 AVR cycles, error 4.9e-07
  *   real      float
  *   error     normalized, against the mpmath reference (MODEL.md section 9),
  *             measured on the host build of this code over 10,004 pressures:
@@ -84,9 +84,9 @@ static int eff3_m0_inverse(eff3_m0_real dl, eff3_m0_real *p_i);
  * regenerate with `python -m mpam_codegen build`.
  * Tier: surrogate (contact stage: dl+ddl_dp 64 pieces x degree 3; coefficients in program
  *             memory on the AVR)
- *             auto chose surrogate: 2692 AVR cycles worst case (median 2385), max normalized error
- *             4.6e-07 <= max_error 2e-06; also met the budget: newton: 17190 AVR cycles worst case
- *             (median 16550), error 4.9e-07.
+ *             auto chose surrogate: estimated 2,500 AVR cycles worst case (static cost model;
+ *             measured figures: docs/avr.md), max normalized error 4.6e-07 <= max_error 2e-06; also
+ *             met the budget: newton: estimated 16,700 AVR cycles, error 4.9e-07.
  * The CasADi-generated internals come first (all static), then the wrapper
  * that implements docs/contract.md: range and non-finite handling, the stage,
  * the struct.

@@ -13,9 +13,9 @@
  *   tier      surrogate (contact stage: dl+ddl_dp 64 pieces x degree 3, beta+dbeta_dp 64 pieces x
  *             degree 3, dr 32 pieces x degree 2, p_o 48 pieces x degree 2; coefficients in program
  *             memory on the AVR)
- *             auto chose surrogate: 6519 AVR cycles worst case (median 6088), max normalized error
- *             5e-07 <= max_error 2e-06; also met the budget: newton: 24623 AVR cycles worst case
- *             (median 23625), error 5.8e-07
+ *             auto chose surrogate: estimated 6,600 AVR cycles worst case (static cost model;
+ *             measured figures: docs/avr.md), max normalized error 5e-07 <= max_error 2e-06; also
+ *             met the budget: newton: estimated 24,200 AVR cycles, error 5.8e-07
  *   real      float
  *   error     normalized, against the mpmath reference (MODEL.md section 9),
  *             measured on the host build of this code over 10,004 pressures:

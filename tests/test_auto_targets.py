@@ -1,9 +1,12 @@
 """Issue 5: the tier `auto` picks stays within its cycle target and error budget on the AVR.
 
-simavr's cycle counts are exact and repeatable, so they are asserted here (host timings
-never are).  Targets: all six fields <= 15,000 cycles worst case; fields dl and ddl_dp
-<= 3,000 cycles worst case; both at the scene's max_error (2e-6) against the mpmath
-reference, measured on the AVR's own float results.
+``auto`` chooses by the static cost model (issue 9: the build needs no AVR tools, see
+tests/test_cost_model.py); here its choice is built for the ATmega2560 and measured in
+simavr, whose cycle counts are exact and repeatable, so they are asserted here (host
+timings never are).  Targets: all six fields <= 15,000 cycles worst case; fields dl and
+ddl_dp <= 3,000 cycles worst case; both at the scene's max_error (2e-6) against the mpmath
+reference, measured on the AVR's own float results.  Without avr-gcc, avr-libc or simavr
+these tests fail with one line naming the packages to install.
 """
 from __future__ import annotations
 
@@ -38,8 +41,17 @@ UNSEEN = {
 }
 
 
+def _need_avr() -> None:
+    try:
+        verify_avr.check_toolchain()
+        return
+    except verify_avr.AvrToolchainMissing as exc:
+        msg = str(exc)
+    pytest.fail(msg, pytrace=False)  # one line, naming apt-get install gcc-avr avr-libc simavr
+
+
 def _avr_run(sc, gen_dir: Path, work: Path):
-    verify_avr.check_toolchain()
+    _need_avr()
     m = Model(sc)
     p = accuracy.pressure_grid(sc, m, 301)
     elf = verify_avr.build_firmware(sc.name, gen_dir, work, p, ())
@@ -80,7 +92,10 @@ def test_auto_meets_the_dl_ddl_target(case, tmp_path):
         sc = scene.Scene.from_dict(UNSEEN, source="unseen_auto.toml")
     else:
         sc = scene.load("mpam60").changed("outputs", fields=["dl", "ddl_dp"]).changed(name="m60_dl_ddl")
+    _need_avr()  # before the build, which itself needs no AVR tool
     em = build.build_scene(sc, tmp_path / "gen", log=lambda s: None)
+    assert re.search(r"auto chose \S+: estimated [\d,]+ AVR cycles worst case \(static cost model",
+                     re.sub(r"\s*\n \*\s*", " ", em.header)), "the header labels the cycles as an estimate"
     tier = _chosen(em.header)
     cycles, errs, _ = _avr_run(sc, tmp_path / "gen", tmp_path / "avr")
     print(f"{case}: auto chose {tier}; AVR cycles max {cycles.max()} (target {DL_DDL_TARGET}); errors {errs}")

@@ -22,10 +22,9 @@ from mpam_codegen.emit.actuator import Emitted, emit_scene, write
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import FIELDS, Scene, SceneError, load
 from mpam_codegen.tiers import Tier, make_tier
-from mpam_codegen.check import accuracy
-from mpam_codegen.targets import avr as verify_avr
-import casadi as ca
+from mpam_codegen.check import cost as cost_model
 from mpam_codegen.check.accuracy import measure_forward
+from mpam_codegen.targets.avr import cost as avr_cost
 import subprocess
 import hashlib
 import casadi
@@ -40,43 +39,6 @@ class CachedTier:
     info: dict
 
 
-def avr_worst_cycles(scene: Scene, model: Model, gen_dir: Path, work: Path, n: int = 201) -> tuple[int, int]:
-    """(worst, median) simavr cycles of <name>_forward over n pressures of the range (float scenes)."""
-
-    verify_avr.check_toolchain()
-    p = accuracy.pressure_grid(scene, model, n)
-    elf = verify_avr.build_firmware(scene.name, gen_dir, work, p, ())
-    rows, _ = verify_avr.run_firmware(elf)
-    cyc = sorted(r["cycles"] for r in rows)
-    return int(cyc[-1]), int(cyc[len(cyc) // 2])
-
-
-def host_cost(tier: Tier) -> float:
-    """A deterministic estimate of the contact stage's host cost (flops weighted by latency).
-
-    Used by ``tier = "auto"`` for double scenes: timing on a shared machine would make
-    the choice, and so the generated files, change from run to run.  The benchmark
-    (``python -m mpam_codegen bench``) measures the real nanoseconds.
-    """
-
-    if tier.s1_fits:
-        return float(sum((2 * f.n - 1 if f.deriv else f.n) * 2 + 6 for f in tier.s1_fits)) + 4
-    f = tier.s1
-    if f is None:
-        return 0.0
-    w = {ca.OP_DIV: 4, ca.OP_SQRT: 6, ca.OP_SIN: 20, ca.OP_COS: 20, ca.OP_ATAN: 20, ca.OP_ACOS: 20,
-         ca.OP_ATAN2: 25, ca.OP_CALL: 50}
-    if not isinstance(f, ca.Function) or not f.is_a("SXFunction"):
-        return 1e6  # a rootfinder with an inner loop: never the cheapest
-    cost = 0.0
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
-        if op in (ca.OP_CONST, ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_PARAMETER):
-            continue
-        cost += w.get(op, 1)
-    return cost
-
-
 def _candidates(scene: Scene, model: Model) -> list[str]:
     names = ["surrogate", "newton"]
     if model.has_contact:
@@ -85,12 +47,41 @@ def _candidates(scene: Scene, model: Model) -> list[str]:
     return names
 
 
-def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict, int, str]:
-    """The cheapest tier/variant whose measured error meets max_error (MODEL.md, issue: speed vs error)."""
+@dataclass
+class Candidate:
+    """One tier ``auto`` considered: its host-measured error and its static cost estimate."""
 
+    name: str
+    tier: Tier
+    errors: dict
+    n: int  # pressures the error was measured on
+    err: float  # the worst field's normalized error
+    cost: float | None = None  # static estimate (AVR cycles for float scenes, host weights for double)
+    txt: str = ""  # the estimate, as the header states it
+    short: str = ""
+
+    @property
+    def eligible(self) -> bool:
+        """Met the error budget and has a cost estimate: auto may choose it."""
+        return self.cost is not None
+
+
+def _round_estimate(x: float) -> str:
+    """An estimate to the nearest 100 cycles, with thousands separators (``6,600``)."""
+    return f"{int(round(x, -2)):,}"
+
+
+def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candidate]:
+    """Every candidate of ``auto``: its C's error measured on the host, its cost estimated statically.
+
+    The cost is the static cost model's (:mod:`mpam_codegen.check.cost`): for float scenes the
+    worst case of ``<name>_forward`` in AVR cycles (the ATmega2560's table), for double scenes
+    :func:`~mpam_codegen.check.cost.host_cost`.  Nothing is compiled for the AVR nor simulated.
+    A candidate over the error budget, or whose cost is not estimable, keeps ``cost = None``
+    (it is not :attr:`~Candidate.eligible`).
+    """
     budget = scene.target.max_error
-    float_scene = scene.target.real == "float"
-    rows = []
+    out = []
     for name in _candidates(scene, model):
         try:
             tier = make_tier(scene, model, name)
@@ -101,33 +92,53 @@ def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict
         d = work / name.replace(":", "_")
         write(em, d / "gen")
         errors, n = measure_forward(scene, model, d / "gen", d / "build")
-        err = max(errors.values())
-        if err > budget:
-            log(f"[{scene.name}] auto: {tier.name}: max error {err:.2g} > max_error {budget:g}")
+        c = Candidate(name, tier, errors, n, max(errors.values()))
+        out.append(c)
+        if c.err > budget:
+            log(f"[{scene.name}] auto: {tier.name}: max error {c.err:.2g} > max_error {budget:g}")
             continue
-        if float_scene:
-            worst, med = avr_worst_cycles(scene, model, d / "gen", d / "avr")
-            cost, txt = worst, f"{worst} AVR cycles worst case (median {med})"
-        else:
-            cost = host_cost(tier)
-            txt = f"host cost estimate {cost:g}"
-        log(f"[{scene.name}] auto: {tier.name}: max error {err:.2g}, {txt}")
-        rows.append((cost, name, tier, errors, n, err, txt))
+        try:
+            if scene.target.real == "float":
+                est = cost_model.estimate_forward(scene, model, tier, avr_cost.CYCLES)
+                c.cost = est.worst
+                c.short = f"estimated {_round_estimate(est.worst)} AVR cycles"
+                c.txt = c.short + " worst case"
+            else:
+                c.cost = cost_model.host_cost(tier)
+                c.txt = c.short = f"host cost estimate {c.cost:g}"
+        except cost_model.NotEstimable as exc:
+            log(f"[{scene.name}] auto: {tier.name}: cost not estimable ({exc}): not chosen")
+            continue
+        log(f"[{scene.name}] auto: {tier.name}: max error {c.err:.2g}, {c.txt}")
+    return out
+
+
+def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict, int, str]:
+    """The cheapest tier/variant whose measured error meets max_error, by the static cost model.
+
+    Float scenes are ranked by the model's worst case of ``<name>_forward`` on the ATmega2560
+    (``targets/avr/cost.py``), double scenes by the host's flop weights; measured cycles are
+    in docs/avr.md and tests/test_cost_model.py, which holds the model to simavr.
+    """
+    budget = scene.target.max_error
+    cands = auto_candidates(scene, model, work, log)
+    rows = [c for c in cands if c.eligible]
     if not rows:
         raise SceneError(f"{scene.source}: [target] max_error = {budget:g}: no tier meets it "
                          f"(tried {', '.join(_candidates(scene, model))})")
-    rows.sort(key=lambda r: (r[0], r[1]))
-    cost, name, tier, errors, n, err, txt = rows[0]
-    others = "; ".join(f"{r[1]}: {r[6]}, error {r[5]:.2g}" for r in rows[1:])
-    choice = (f"auto chose {name}: {txt}, max normalized error {err:.2g} <= max_error {budget:g}"
-              + (f"; also met the budget: {others}" if others else ""))
-    return tier, errors, n, choice
+    rows.sort(key=lambda c: (c.cost, c.name))
+    best = rows[0]
+    how = " (static cost model; measured figures: docs/avr.md)" if scene.target.real == "float" else ""
+    others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows[1:])
+    choice = (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} <= max_error "
+              f"{budget:g}" + (f"; also met the budget: {others}" if others else ""))
+    return best.tier, best.errors, best.n, choice
 
 
 def _tool_versions() -> str:
-
+    """The host compiler's version: the only tool a build runs (the AVR tools are not used by build)."""
     out = []
-    for cmd in (["gcc", "--version"], ["avr-gcc", "--version"], ["simavr", "--help"]):
+    for cmd in (["gcc", "--version"],):
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=20)
             text = (r.stdout or r.stderr).strip()
