@@ -32,9 +32,11 @@ from mpam_codegen.pipeline import build
 
 from mpam_codegen.physics import reference
 
+from mpam_codegen import targets
 from mpam_codegen.targets import host as vh
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import FIELDS, Scene, load, shipped
+from mpam_codegen.spec.contract import STATUS  # noqa: F401  (H.STATUS in the tests)
 
 REPO = Path(__file__).resolve().parent.parent
 GENERATED = REPO / "generated"
@@ -44,10 +46,9 @@ BOUND = {"double": 1e-12, "float": 2e-6}
 #: Grid size for the accuracy tests (issue 3: at least 2,001).
 GRID = 2001
 
-STATUS = {"OK": 0, "BELOW_RANGE": 1, "ABOVE_RANGE": 2, "NOT_FINITE": 3, "UNREACHABLE": 4}
-
-HAVE_CC = shutil.which("make") is not None and (Path("/usr/bin/gcc").exists() or shutil.which("gcc") is not None)
-needs_cc = pytest.mark.skipif(not HAVE_CC, reason="make and gcc are required")
+#: The host target's compiler is installed (its tools are the only requirement of a host build).
+HAVE_CC = not targets.get("host").missing_tools()
+needs_cc = pytest.mark.skipif(not HAVE_CC, reason="gcc is required (Debian: apt-get install gcc)")
 
 COMBOS = [("newton", "float"), ("newton", "double"), ("generic", "float"), ("generic", "double")]
 
@@ -206,8 +207,7 @@ def reference_at(scene: Scene, p: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def errors(values: dict, ref: dict, fields) -> dict[str, float]:
-    return {k: reference.normalized_error(values[k], ref[k]) for k in fields}
+errors = accuracy.errors
 
 
 def fmt_errors(e: dict) -> str:

@@ -59,8 +59,8 @@ def _chosen(header: str) -> str:
 @pytest.mark.parametrize("name", scene.shipped("actuator"))
 def test_shipped_auto_choice_meets_target_on_avr(name, tmp_path):
     sc = scene.load(name)
-    if sc.target.real != "float" or sc.target.tier != "auto":
-        pytest.skip(f"{name} is not a float scene with tier = auto")
+    if sc.target.mcu != "atmega2560" or sc.target.tier != "auto":
+        pytest.skip(f"{name} is not an ATmega2560 scene with tier = auto")
     header = (REPO / "generated" / f"{name}.h").read_text()
     tier = _chosen(header)
     cycles, errs, elf = _avr_run(sc, REPO / "generated", tmp_path)

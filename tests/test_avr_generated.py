@@ -38,7 +38,7 @@ from mpam_codegen.pipeline import build
 from mpam_codegen import spec as scene_mod
 
 from mpam_codegen.targets import avr as verify_avr
-from mpam_codegen.reports.avr import STATUS
+from mpam_codegen.spec.contract import STATUS
 from mpam_codegen.tiers import TIER_NAMES, make_tier
 
 #: Normalized error budget on the AVR (MODEL.md section 9, float scenes).
@@ -117,7 +117,7 @@ def avr_scene(tmp_path_factory, mt):
             sc = base.with_actuator(alpha_deg=math.degrees(lock + (1e-4 if spec == "lock+" else -1e-4)))
         else:
             sc = base.with_actuator(**spec) if spec else base
-        assert sc.target.real == "float"
+        assert sc.target.mcu == "atmega2560" and sc.target.real == "float"
         cache[case] = sc
         return sc
 
@@ -296,13 +296,17 @@ def test_inverse_unreachable_gives_documented_status(case, tier, avr, avr_scene,
 
 
 def test_status_codes_are_the_contracts(avr):
-    """The generated header's codes are docs/contract.md's (and avr_report.STATUS)."""
+    """The measured headers' codes are docs/contract.md's (and spec/contract.py's STATUS)."""
     text = (ROOT / "docs" / "contract.md").read_text(encoding="utf-8")
     documented = {k: int(v) for k, v in re.findall(
         r"#define <NAME>_(OK|[A-Z_]*(?:RANGE|FINITE|UNREACHABLE)[A-Z_]*)\s+(\d+)\b", text)}
     assert documented == STATUS
     for t in TIER_NAMES:
-        assert avr("mpam60", t)["status_codes"] == STATUS
+        r = avr("mpam60", t)
+        header = (Path(r["gen_dir"]) / "mpam60.h").read_text()
+        codes = {k: int(v) for k, v in re.findall(
+            r"^#define\s+MPAM60_(OK|[A-Z_]*(?:RANGE|FINITE|UNREACHABLE)[A-Z_]*)\s+(\d+)\b", header, flags=re.M)}
+        assert codes == STATUS, t
 
 
 # --------------------------------------------------------------------- the generic tier
@@ -404,17 +408,20 @@ def test_cycle_counts_are_exact(tier, avr):
 
 # --------------------------------------------------------------------- report
 def test_double_scene_is_refused(tmp_path):
-    sc = scene_mod.load("mpam60").changed("target", real="double")
-    with pytest.raises(avr_report.AvrReportError, match=r"real = 'double'.*float"):
-        avr_report.measure(sc, "newton", tmp_path)
-    with pytest.raises(avr_report.AvrReportError, match="no float scene"):
-        avr_report.write_report([sc], tmp_path / "avr.md", log=lambda s: None)
-    assert not (tmp_path / "avr.md").exists()
+    """A double scene runs on the host (its default mcu); so does a float scene with mcu = "host"."""
+    for sc in (scene_mod.load("mpam60").changed("target", real="double"),
+               scene_mod.load("mpam60").changed("target", mcu="host")):
+        assert sc.target.mcu == "host"
+        with pytest.raises(avr_report.AvrReportError, match=r"mcu = 'host'.*atmega2560"):
+            avr_report.measure(sc, "newton", tmp_path)
+        with pytest.raises(avr_report.AvrReportError, match="no scene to measure"):
+            avr_report.write_report([sc], tmp_path / "avr.md", log=lambda s: None)
+        assert not (tmp_path / "avr.md").exists()
 
 
 def test_shipped_float_scenes_are_measured():
     assert {"mpam60", "mpam70"} <= set(SHIPPED_FLOAT)
-    assert all(isinstance(sc, scene_mod.Scene) and sc.target.real == "float"
+    assert all(isinstance(sc, scene_mod.Scene) and sc.target.mcu == "atmega2560" and sc.target.real == "float"
                for sc in avr_report.float_scenes(SHIPPED_FLOAT))
 
 

@@ -1,4 +1,4 @@
-"""Self-test of the AVR harness (c_harness/avr) and its driver (mpam_codegen.targets.avr).
+"""Self-test of the AVR harness (mpam_codegen/targets/avr/harness.c) and its driver (mpam_codegen.targets.avr).
 
 A hand-written toy float scene following docs/contract.md is written into tmp_path,
 built for the ATmega2560, run in simavr, and compared with numpy float32 evaluation of
@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from mpam_codegen.spec import contract
 from mpam_codegen.targets import avr as va
 
 TOY_H = """\
@@ -24,10 +25,7 @@ typedef struct {
     unsigned char stage;
 } toy_state;
 
-#define TOY_OK          0
-#define TOY_BELOW_RANGE 1
-#define TOY_ABOVE_RANGE 2
-#define TOY_NOT_FINITE  3
+%(status)s
 
 #define TOY_P_MIN  0.0f
 #define TOY_P_MAX  6.0e5f
@@ -40,7 +38,7 @@ int toy_forward(toy_real p_i, toy_state *out);
 int toy_inverse(toy_real dl, toy_real *p_i);
 
 #endif
-"""
+""" % {"status": "\n".join(f"#define TOY_{k} {v}" for k, v in contract.STATUS.items())}
 
 TOY_C = """\
 #include <math.h>
@@ -127,13 +125,13 @@ def _ref_dl(p):
 def ref_forward(p_in):
     p = F(p_in)
     if not np.isfinite(p):
-        st, p = 3, P_MIN
+        st, p = contract.NOT_FINITE, P_MIN
     elif p < P_MIN:
-        st, p = 1, P_MIN
+        st, p = contract.BELOW_RANGE, P_MIN
     elif p > P_MAX:
-        st, p = 2, P_MAX
+        st, p = contract.ABOVE_RANGE, P_MAX
     else:
-        st = 0
+        st = contract.OK
     d = F(1.0) + F(1e-6) * p
     beta = F(0.6) + F(1e-7) * p
     return st, int(p > F(2.0e5)), {
@@ -147,12 +145,12 @@ def ref_forward(p_in):
 def ref_inverse(dl_in):
     dl = F(dl_in)
     if not np.isfinite(dl):
-        return 3, P_MIN
+        return contract.NOT_FINITE, P_MIN
     if dl > F(0):
-        return 1, P_MIN
+        return contract.BELOW_RANGE, P_MIN
     if dl < _ref_dl(P_MAX):
-        return 2, P_MAX
-    return 0, -dl / (F(1e-8) + F(1e-6) * dl)
+        return contract.ABOVE_RANGE, P_MAX
+    return contract.OK, -dl / (F(1e-8) + F(1e-6) * dl)
 
 
 def ulps(a, b):

@@ -1,4 +1,4 @@
-"""Smoke test of ``python -m mpam_codegen bench`` (mpam_codegen/bench.py, c_harness/host/bench.c).
+"""Smoke test of ``python -m mpam_codegen bench`` (mpam_codegen/reports/bench.py, mpam_codegen/targets/host/bench.c).
 
 One quick run on mpam60, float build only (small grids, few repeats): the report
 has a row per tier, the Pareto PNG exists, the numbers are sane (errors finite,
@@ -9,12 +9,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import shutil
 
 import numpy as np
 import pytest
 
 from mpam_codegen.reports import bench
+from mpam_codegen.targets import host
 
 from mpam_codegen import spec as scene_mod
 
@@ -33,8 +33,8 @@ def _avr_toolchain() -> bool:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    if shutil.which("gcc") is None or shutil.which("make") is None:
-        pytest.skip("gcc and make are needed for the host bench")
+    if host.TARGET.missing_tools():
+        pytest.skip("gcc is needed for the host bench (Debian: apt-get install gcc)")
     out = tmp_path_factory.mktemp("bench") / "docs" / "bench.md"
     params = dataclasses.replace(bench.QUICK, builds=("float",))
     res = bench.run(["mpam60"], out, params=params, log=lambda s: None, echo=False)

@@ -31,11 +31,11 @@ from mpam_codegen.pipeline import effector as eb
 from mpam_codegen.check import effector as ev
 
 from mpam_codegen.targets import avr as verify_avr
-from mpam_codegen.spec import Scene, SceneError, load, shipped
+from mpam_codegen.spec import Scene, SceneError, contract, load, shipped
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATED = ROOT / "generated"
-STATUS = {"OK": 0, "BELOW_RANGE": 1, "ABOVE_RANGE": 2, "NOT_FINITE": 3, "UNREACHABLE": 4}
+STATUS = contract.STATUS
 #: normalized error budgets (docs/effector.md)
 BOUND = {"float": 2e-6, "double": 1e-12}
 #: printed at the end of the module (pytest -s / -rA)

@@ -23,18 +23,17 @@ and hangs for p == -7.
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mpam_codegen.spec import contract
 from mpam_codegen.targets import host as vh
+from mpam_codegen.targets import runner
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("make") is None or not (Path("/usr/bin/gcc").exists() or shutil.which("gcc")),
-    reason="make and gcc are required",
-)
+pytestmark = pytest.mark.skipif(bool(vh.TARGET.missing_tools()),
+                                reason="gcc is required (Debian: apt-get install gcc)")
 
 P_MIN = 1.0e4
 P_MAX = 6.0e5
@@ -54,6 +53,11 @@ def _lit(x: float, real: str) -> str:
     return _const(x, real).hex() + ("f" if real == "float" else "")
 
 
+def _status_macros(up: str) -> str:
+    """The status codes of the C contract, from the one table (spec/contract.py)."""
+    return "\n".join(f"#define {up}_{k} {v}" for k, v in contract.STATUS.items())
+
+
 def _header(name: str, real: str, fields: list[str], has_inverse: bool) -> str:
     up = name.upper()
     return f"""\
@@ -65,10 +69,7 @@ typedef struct {{
     unsigned char stage;
 }} {name}_state;
 
-#define {up}_OK          0
-#define {up}_BELOW_RANGE 1
-#define {up}_ABOVE_RANGE 2
-#define {up}_NOT_FINITE  3
+{_status_macros(up)}
 
 #define {up}_P_MIN  {_lit(P_MIN, real)}
 #define {up}_P_MAX  {_lit(P_MAX, real)}
@@ -219,13 +220,13 @@ def _ref_forward(p: float, real: str) -> dict:
         x = f(p)
     pmin, pmax = f(_const(P_MIN, real)), f(_const(P_MAX, real))
     if not np.isfinite(x):
-        status, x = 3, pmin
+        status, x = contract.NOT_FINITE, pmin
     elif x < pmin:
-        status, x = 1, pmin
+        status, x = contract.BELOW_RANGE, pmin
     elif x > pmax:
-        status, x = 2, pmax
+        status, x = contract.ABOVE_RANGE, pmax
     else:
-        status = 0
+        status = contract.OK
     k_dl, b0, k_b = f(_const(K_DL, real)), f(_const(B0, real)), f(_const(K_B, real))
     return {
         "status": status,
@@ -238,13 +239,13 @@ def _ref_forward(p: float, real: str) -> dict:
 
 def _ref_inverse(dl: float) -> dict:
     if not math.isfinite(dl):
-        return {"status": 3, "p_i": P_MIN}
+        return {"status": contract.NOT_FINITE, "p_i": P_MIN}
     p = dl / K_DL
     if p < P_MIN:
-        return {"status": 1, "p_i": P_MIN}
+        return {"status": contract.BELOW_RANGE, "p_i": P_MIN}
     if p > P_MAX:
-        return {"status": 2, "p_i": P_MAX}
-    return {"status": 0, "p_i": p}
+        return {"status": contract.ABOVE_RANGE, "p_i": P_MAX}
+    return {"status": contract.OK, "p_i": p}
 
 
 def _pressures(n: int = 400) -> list[float]:
@@ -356,9 +357,9 @@ def test_raw_text_input(scenes, tmp_path):
             "f -0\nn\nt\n")
     f = tmp_path / "in.txt"
     f.write_text(text)
-    res = vh._run([str(exe), str(f)], timeout=10)
+    res = runner.run([str(exe), str(f)], timeout=10)
     assert res.returncode == 0, res.stderr
-    res2 = vh._run([str(exe)], input_text=text, timeout=10)
+    res2 = runner.run([str(exe)], input=text, timeout=10)
     assert res2.stdout == res.stdout
     lines = res.stdout.splitlines()
     assert lines[0].split()[:3] == ["f", "3", "0"] and lines[0].split()[3] in ("nan", "-nan")
@@ -368,7 +369,7 @@ def test_raw_text_input(scenes, tmp_path):
     assert lines[4].split()[:4] == ["f", "0", "1", "-0"]
     assert lines[5] == "n dl dr p_o"
     assert lines[6] == "t 8 1 10000 600000"
-    bad = vh._run([str(exe)], input_text="f 1\nf 1x\n", timeout=10)
+    bad = runner.run([str(exe)], input="f 1\nf 1x\n", timeout=10)
     assert bad.returncode == 2 and "line 2" in bad.stderr
 
 

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import math
 import re
-import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -36,7 +34,9 @@ import numpy as np
 from mpam_codegen.version import __version__
 from mpam_codegen.physics import reference
 from mpam_codegen import spec as scene_mod
+from mpam_codegen.spec.contract import STATUS
 from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.targets import runner
 from mpam_codegen.check.accuracy import pressure_grid
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import Scene, SceneError
@@ -47,7 +47,6 @@ __all__ = [
     "AvrReportError",
     "DEFAULT_GRID",
     "DEFAULT_INVERSE",
-    "STATUS",
     "bad_forward_inputs",
     "bad_inverse_inputs",
     "reference_at",
@@ -55,7 +54,6 @@ __all__ = [
     "toolchain_versions",
     "float_scenes",
     "measurable",
-    "header_status_codes",
     "render_report",
     "write_report",
 ]
@@ -65,15 +63,12 @@ DEFAULT_GRID = 256
 #: Grid pressures whose reference displacement is fed to the inverse (round trip).
 DEFAULT_INVERSE = 64
 
-#: Status codes of the generated header (docs/contract.md; UNREACHABLE: inverse only).
-STATUS = {"OK": 0, "BELOW_RANGE": 1, "ABOVE_RANGE": 2, "NOT_FINITE": 3, "UNREACHABLE": 4}
-
 F32 = np.float32
 REGENERATE = "python -m mpam_codegen avr"
 
 
 class AvrReportError(SceneError):
-    """A scene that cannot be measured on the AVR (e.g. a double scene)."""
+    """A scene that cannot be measured on the AVR (an end-effector, or [target] mcu not the ATmega2560)."""
 
 
 # ------------------------------------------------------------------ inputs
@@ -137,14 +132,6 @@ def _header_real(gen_dir: Path, name: str, macro: str) -> float | None:
     return float(m.group(1)) if m else None
 
 
-def header_status_codes(header: Path, name: str) -> dict[str, int]:
-    """{"OK": 0, ...}: the <NAME>_<CODE> integer macros of a generated header."""
-    text = Path(header).read_text()
-    up = re.escape(name.upper())
-    return {m.group(1): int(m.group(2)) for m in re.finditer(
-        rf"^#define\s+{up}_(OK|[A-Z_]*(?:RANGE|FINITE|UNREACHABLE)[A-Z_]*)\s+(\d+)\b", text, flags=re.M)}
-
-
 def _as_f32(x: float) -> float:
     with np.errstate(over="ignore"):
         return float(F32(x))
@@ -157,8 +144,9 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
 
     ``work_dir`` receives ``gen/`` (the emitted C) and ``avr/`` (objects, firmware).
     ``extra_pressures`` are added to the grid (clipped to the range; as float32).
-    Raises :class:`AvrReportError` for a double (or end-effector) scene,
-    :class:`mpam_codegen.verify_avr.AvrToolchainMissing` without the toolchain.
+    Raises :class:`AvrReportError` for a scene whose ``[target] mcu`` is not the ATmega2560
+    (or an end-effector scene), :class:`mpam_codegen.targets.avr.AvrToolchainMissing`
+    without the toolchain.
 
     Main keys of the result: ``errors`` ({field: normalized error}), ``max_error``,
     ``stage_mismatches``, ``cycles`` / ``cycles_stage[0|1]`` ({min, median, max, n} over the
@@ -176,8 +164,6 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
         raise AvrReportError(f"{getattr(scene, 'source', scene)}: {why}")
     verify_avr.check_toolchain()
     work = Path(work_dir)
-    if re.search(r"[:\s]", str(work.resolve())):
-        raise ValueError(f"work_dir {work}: make cannot build in a path with ':' or blanks")
     gen, out = work / "gen", work / "avr"
     model = model or Model(scene)
     tier = make_tier(scene, model, tier_name)
@@ -267,7 +253,6 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
         "fields": fields,
         "P_c": float(c.P_c),
         "P_c_float": _header_real(gen, name, "P_C"),
-        "status_codes": header_status_codes(gen / f"{name}.h", name),
         "gen_dir": str(gen),
         "elf": str(elf),
         "pressures": [float(x) for x in p],
@@ -304,22 +289,24 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
 
 # ----------------------------------------------------------------- report
 
-def _run_text(cmd: list[str]) -> str:
+def _run_text(cmd: list[str], input: str | None = None) -> str:
+    """stdout of a version probe ("" if the program is missing, fails or hangs)."""
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.TimeoutExpired):
+        proc = runner.run(cmd, input=input, timeout=30)
+    except (runner.ToolMissing, runner.Timeout):
         return ""
     return proc.stdout.strip() if proc.returncode == 0 else ""
 
 
 def toolchain_versions() -> dict[str, str]:
     """Versions of avr-gcc, avr-libc and simavr (with the Debian package versions when known)."""
-    probe = subprocess.run(["avr-gcc", "-mmcu=atmega2560", "-E", "-dM", "-x", "c", "-"],
-                           input="#include <avr/version.h>\n", capture_output=True, text=True)
-    m = re.search(r'__AVR_LIBC_VERSION_STRING__\s+"([^"]+)"', probe.stdout)
-    v = {"avr-gcc": _run_text(["avr-gcc", "-dumpversion"]), "avr-libc": m.group(1) if m else "",
+    cc = verify_avr.TARGET.cc
+    probe = _run_text([cc, f"-mmcu={verify_avr.TARGET.mcu}", "-E", "-dM", "-x", "c", "-"],
+                      input="#include <avr/version.h>\n")
+    m = re.search(r'__AVR_LIBC_VERSION_STRING__\s+"([^"]+)"', probe)
+    v = {"avr-gcc": _run_text([cc, "-dumpversion"]), "avr-libc": m.group(1) if m else "",
          "simavr": ""}
-    if shutil.which("dpkg-query"):
+    if runner.which("dpkg-query"):
         for key, pkg in (("avr-gcc", "gcc-avr"), ("avr-libc", "avr-libc"), ("simavr", "simavr")):
             ver = _run_text(["dpkg-query", "-W", "-f=${Version}", pkg])
             if ver:
@@ -330,17 +317,18 @@ def toolchain_versions() -> dict[str, str]:
 def measurable(sc) -> str | None:
     """None if the scene can be measured on the AVR, else the reason it cannot."""
     if not isinstance(sc, Scene):
-        return ("an end-effector scene (three actuators, another C contract); the AVR harness "
-                "runs single-actuator scenes")
-    if sc.target.real != "float":
-        return (f"[target] real = {sc.target.real!r}: only float scenes run on the ATmega2560 "
-                "(avr-gcc's double is 32 bits); use real = \"float\" for AVR measurements")
+        return ("an end-effector scene (three actuators, another C contract); this report "
+                "measures single-actuator scenes")
+    if sc.target.mcu != verify_avr.TARGET.name:
+        return (f"[target] mcu = {sc.target.mcu!r} (real = {sc.target.real!r}): this report measures "
+                f"scenes for the {verify_avr.TARGET.name}; use mcu = \"{verify_avr.TARGET.name}\" "
+                "(and real = \"float\": avr-gcc's double is 32 bits)")
     return None
 
 
 def float_scenes(specs: Iterable) -> list[Scene]:
     """The scenes of ``specs`` (paths, shipped names or scenes) that run on the AVR:
-    single-actuator scenes with real = "float"."""
+    single-actuator scenes with [target] mcu = "atmega2560" (hence real = "float")."""
     out = []
     for s in specs:
         sc = s if not isinstance(s, (str, Path)) else scene_mod.load(s)
@@ -515,8 +503,8 @@ def write_report(specs: Iterable, out_path, tiers: Sequence[str] | None = None, 
             continue
         scenes.append(sc)
     if not scenes:
-        raise AvrReportError("avr: no float scene to measure (only single-actuator scenes with "
-                             "[target] real = \"float\" run on the ATmega2560)")
+        raise AvrReportError("avr: no scene to measure (only single-actuator scenes with "
+                             "[target] mcu = \"atmega2560\" run on the ATmega2560)")
     versions = toolchain_versions()
     results = []
     print(TABLE_HEAD, flush=True)
@@ -527,7 +515,7 @@ def write_report(specs: Iterable, out_path, tiers: Sequence[str] | None = None, 
             model = Model(sc)
             for t in tiers:
                 log(f"[{sc.name}] {t}: emitting C, building for the atmega2560, running in simavr ...")
-                # make cannot take ':' (newton:2) in a path
+                # a directory name without ':' (newton:2) or other odd characters
                 r = measure(sc, t, base / re.sub(r"[^A-Za-z0-9_.-]", "_", f"{sc.name}_{t}"), n_grid,
                             model=model)
                 results.append(r)

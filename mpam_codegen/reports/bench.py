@@ -18,7 +18,7 @@ a. the normalized error of every field (MODEL.md section 9) of the host C on
    as float C;
 b. host nanoseconds per ``<name>_forward`` call (value and Jacobian) of the C
    compiled with gcc -O2 into ``mpam_codegen/targets/host/bench.c``
-   (``mpam_codegen/targets/host/bench.mk``), every build of every tier of every scene
+   (:func:`mpam_codegen.targets.host.build_bench`, the host target's flags), every build of every tier of every scene
    run round-robin for several rounds, so that machine noise hits them alike;
    ratios to the ``generic`` tier of the same build;
 c. ATmega2560 cycles (min, median, max) in simavr over a few hundred float
@@ -43,7 +43,6 @@ import os
 import platform
 import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -55,6 +54,7 @@ import numpy as np
 
 from mpam_codegen.version import __version__
 from mpam_codegen.targets import host as host_target
+from mpam_codegen.targets import runner
 from mpam_codegen.check import accuracy
 from mpam_codegen.physics import reference
 from mpam_codegen import spec as scene_mod
@@ -84,8 +84,6 @@ __all__ = [
 ]
 
 REGENERATE = "python -m mpam_codegen bench"
-HOST_DIR = Path(host_target.__file__).resolve().parent
-BENCH_MK = HOST_DIR / "bench.mk"
 
 #: Error budget of the double build when the scene is a float scene (MODEL.md section 7 default).
 DOUBLE_BUDGET = 1e-12
@@ -169,7 +167,7 @@ class Build:
     key: str          # "float", "double", "float-dl"
     label: str        # for tables and plots
     scene: Scene
-    avr: bool         # float builds run on the AVR too
+    avr: bool         # the build's [target] mcu is the ATmega2560: it runs there too
 
 
 def builds_of(scene: Scene, keys: Sequence[str] = ("float", "double", "float-dl")) -> list[Build]:
@@ -179,11 +177,12 @@ def builds_of(scene: Scene, keys: Sequence[str] = ("float", "double", "float-dl"
     fl = scene.changed("target", real="float", max_error=budget_f)
     db = scene.changed("target", real="double", max_error=budget_d)
     nf = len(scene.outputs.fields)
-    out = [Build("float", f"float, {nf} fields", fl, True),
-           Build("double", f"double, {nf} fields", db, False)]
+    on_avr = lambda s: s.target.mcu == verify_avr.TARGET.name  # noqa: E731
+    out = [Build("float", f"float, {nf} fields", fl, on_avr(fl)),
+           Build("double", f"double, {nf} fields", db, on_avr(db))]
     if tuple(scene.outputs.fields) != DL_FIELDS:
         dl = fl.changed("outputs", fields=list(DL_FIELDS))
-        out.append(Build("float-dl", "float, dl+ddl_dp", dl, True))
+        out.append(Build("float-dl", "float, dl+ddl_dp", dl, on_avr(dl)))
     return [b for b in out if b.key in keys]
 
 
@@ -232,16 +231,8 @@ class Baseline:
 # ------------------------------------------------------------------ host bench
 
 def build_bench(scene_name: str, gen_dir: Path, out_dir: Path) -> Path:
-    """Compile mpam_codegen/targets/host/bench.c against gen_dir/<scene_name>.{h,c} with gcc -O2."""
-    env = {k: v for k, v in os.environ.items() if k not in ("CFLAGS", "LDFLAGS", "LDLIBS", "MAKEFLAGS", "MFLAGS")}
-    cmd = ["make", "-B", "--no-print-directory", "-f", str(BENCH_MK), "bench",
-           "CC=/usr/bin/gcc" if Path("/usr/bin/gcc").exists() else "CC=gcc",
-           f"SCENE={scene_name}", f"GEN={Path(gen_dir).resolve()}", f"OUT={Path(out_dir).resolve()}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
-    exe = Path(out_dir).resolve() / f"bench_{scene_name}"
-    if proc.returncode != 0 or not exe.is_file():
-        raise RuntimeError(f"building the host bench failed:\n$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
-    return exe
+    """Compile mpam_codegen/targets/host/bench.c against gen_dir/<scene_name>.{h,c} (the host target's flags)."""
+    return host_target.build_bench(scene_name, gen_dir, out_dir)
 
 
 def _parse_bench(text: str) -> dict:
@@ -277,8 +268,7 @@ def undisturbed_median(wall: Sequence[float], cpu: Sequence[float]) -> tuple[flo
 
 
 def run_bench(exe: Path, pressures_file: Path, repeats: int, target_ms: int) -> dict:
-    proc = subprocess.run([str(exe), "-k", str(repeats), "-t", str(target_ms), str(pressures_file)],
-                          capture_output=True, text=True, timeout=600)
+    proc = runner.run([str(exe), "-k", str(repeats), "-t", str(target_ms), str(pressures_file)], timeout=600)
     if proc.returncode != 0:
         raise RuntimeError(f"{exe} exited with {proc.returncode}: {proc.stderr}")
     return _parse_bench(proc.stdout)
@@ -780,8 +770,8 @@ def main(specs: Iterable | None = None, out_path: Path | str = "docs/bench.md", 
 
 def _cmd(args: list[str]) -> str:
     try:
-        proc = subprocess.run(args, capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.TimeoutExpired):
+        proc = runner.run(args, timeout=30)
+    except (runner.ToolMissing, runner.Timeout):
         return ""
     return proc.stdout.strip() if proc.returncode == 0 else ""
 
@@ -1088,11 +1078,11 @@ def render_markdown(res: Result) -> str:
         "than a double one). Tiers: `generic` plus every name `tiers.tier_variants(scene)` lists "
         "(`generic` and `newton` when it does not exist).",
         f"- **Error** (MODEL.md section 9): `accuracy.measure_forward`: the host harness (gcc -O2, "
-        f"c_harness/host) evaluates the C on `accuracy.pressure_grid` ({p.grid:,} evenly spaced pressures over "
+        f"mpam_codegen/targets/host) evaluates the C on `accuracy.pressure_grid` ({p.grid:,} evenly spaced pressures over "
         "[p_min, p_max] in the build's real type, plus P_c and one ulp either side); max|y − y_ref| / max|y_ref| "
         "per field against the mpmath reference (34 digits, `reference.forward`). A float build is compared as "
         "float C.",
-        f"- **Host time**: `mpam_codegen/targets/host/bench.c`, built by `make -f mpam_codegen/targets/host/bench.mk bench` with "
+        f"- **Host time**: `mpam_codegen/targets/host/bench.c`, built by `mpam_codegen.targets.host.build_bench` with "
         f"`{m.get('gcc', 'gcc')}` at `-O2 -std=c99` (no `-march`: generic x86-64) against the same emitted C. It "
         f"calls `<name>_forward` once per pressure over {p.bench_points:,} pressures of the build's grid (sorted, "
         f"as a control loop sweeping the range sees them), R passes per repeat with R calibrated to "

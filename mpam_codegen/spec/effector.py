@@ -6,7 +6,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from mpam_codegen.spec.scene import C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt, _Validator
+from mpam_codegen.spec.scene import (C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt,
+                                     _Validator, target_changes)
 
 #: top-level keys of an effector scene
 _SECTIONS = {"name", "effector", "actuator", "actuators", "range", "outputs", "target"}
@@ -45,8 +46,7 @@ class EffectorScene:
                    "effector": {"offset": self.offset, "phases_deg": list(self.phases_deg)},
                    "range": {"p_min": self.range.p_min, "p_max": self.range.p_max},
                    "outputs": {"jacobian": self.outputs.jacobian, "inverse": self.outputs.inverse},
-                   "target": {"real": self.target.real, "tier": self.target.tier,
-                              "max_error": self.target.max_error}}
+                   "target": self.target.to_dict()}
         if self.shared:
             d["actuator"] = act(self.actuators[0])
         else:
@@ -58,7 +58,10 @@ class EffectorScene:
         data = self.to_dict()
         if section == "actuator" and not self.shared:
             raise ValueError("this scene has [[actuators]]: change data['actuators'][k] through to_dict()")
-        (data if section is None else data[section]).update(changes)
+        if section == "target":
+            data["target"] = target_changes(self.target, data["target"], changes)
+        else:
+            (data if section is None else data[section]).update(changes)
         return EffectorScene.from_dict(data, source=self.source)
 
     @staticmethod
@@ -86,8 +89,7 @@ class EffectorScene:
                     "actuator": {key: getattr(a, key) for key in _ACTUATOR_KEYS},
                     "range": {"p_min": self.range.p_min, "p_max": self.range.p_max},
                     "outputs": {"fields": fields, "inverse": self.outputs.inverse},
-                    "target": {"real": self.target.real, "tier": self.target.tier,
-                               "max_error": self.target.max_error}}
+                    "target": self.target.to_dict()}
             where = self.source if self.shared else f"{self.source} [[actuators]] #{self.actuators.index(a) + 1}"
             out.append(Scene.from_dict(data, source=where))
         return out

@@ -15,6 +15,14 @@ from typing import Any, Mapping
 FIELDS = ("dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp")
 MODELS = ("force-balance", "seed-printed")
 REALS = ("float", "double")
+#: The MCUs a scene may name in ``[target] mcu`` and the reals each runs (one target folder
+#: ``mpam_codegen/targets/<folder>/`` per MCU; docs/targets.md). avr-gcc's ``double`` is 32 bits,
+#: so a double scene cannot run on the ATmega2560.
+MCUS = {"atmega2560": ("float",), "host": ("float", "double")}
+#: ``[target] mcu`` when the scene does not say: the ATmega2560 for float, the host for double.
+DEFAULT_MCU = {"float": "atmega2560", "double": "host"}
+_MCU_WHY = {"atmega2560": "avr-gcc's double is 32 bits; use real = \"float\" on the ATmega2560, "
+                          "or mcu = \"host\" for a double scene"}
 TIERS = ("auto", "generic", "newton", "surrogate")  # and "newton:N", N = 0..20 fixed Newton steps
 
 #: Highest p_max a scene may ask for.  The model is verified up to 1e8 Pa and
@@ -70,9 +78,29 @@ class Outputs:
 
 @dataclass(frozen=True)
 class Target:
+    """``[target]``: the real type, the tier, the error budget and the MCU the code runs on."""
+
     real: str = "float"
     tier: str = "auto"
     max_error: float = 2e-6
+    mcu: str = "atmega2560"
+
+    def to_dict(self) -> dict:
+        return {"real": self.real, "tier": self.tier, "max_error": self.max_error, "mcu": self.mcu}
+
+
+def target_changes(target: Target, data: dict, changes: Mapping[str, Any]) -> dict:
+    """``data`` (a ``[target]`` dict) updated with ``changes`` for ``Scene.changed``.
+
+    A change of ``real`` without one of ``mcu`` moves an mcu that was the default of the
+    old real to the default of the new one (a float scene on the ATmega2560 changed to
+    double runs on the host); any other mcu is kept, and validated with the new real.
+    """
+    data = dict(data)
+    data.update(changes)
+    if "real" in changes and "mcu" not in changes and target.mcu == DEFAULT_MCU.get(target.real):
+        data.pop("mcu", None)
+    return data
 
 
 @dataclass(frozen=True)
@@ -94,7 +122,10 @@ class Scene:
         ``scene.changed("target", tier="generic", real="double")``, ``scene.changed(name="x")``.
         """
         data = self.to_dict()
-        (data if section is None else data[section]).update(changes)
+        if section == "target":
+            data["target"] = target_changes(self.target, data["target"], changes)
+        else:
+            (data if section is None else data[section]).update(changes)
         return Scene.from_dict(data, source=self.source)
 
     def to_dict(self) -> dict:
@@ -104,7 +135,7 @@ class Scene:
             "actuator": {k: getattr(a, k) for k in _ACTUATOR_KEYS},
             "range": {"p_min": self.range.p_min, "p_max": self.range.p_max},
             "outputs": {"fields": list(self.outputs.fields), "inverse": self.outputs.inverse},
-            "target": {"real": self.target.real, "tier": self.target.tier, "max_error": self.target.max_error},
+            "target": self.target.to_dict(),
         }
 
     @staticmethod
@@ -256,7 +287,7 @@ class _Validator:
 
     def target(self, d: Mapping) -> Target:
         s = "target"
-        self.table(d, s, ("real", "tier", "max_error"))
+        self.table(d, s, ("real", "tier", "max_error", "mcu"))
         real = d.get("real", "float")
         if real not in REALS:
             raise self.fail(f"[{s}] real = {_fmt(real)}", f"must be one of {', '.join(REALS)}")
@@ -267,7 +298,14 @@ class _Validator:
         max_error = self.number(s, d, "max_error", 2e-6 if real == "float" else 1e-12)
         if not 0 < max_error < 1:
             raise self.fail(f"[{s}] max_error = {_fmt(max_error)}", "must lie in (0, 1)")
-        return Target(real, tier, max_error)
+        mcu = d.get("mcu", DEFAULT_MCU[real])
+        if not isinstance(mcu, str) or mcu not in MCUS:
+            raise self.fail(f"[{s}] mcu = {_fmt(mcu)}", f"must be one of {', '.join(MCUS)}")
+        if real not in MCUS[mcu]:
+            raise self.fail(f"[{s}] real = {_fmt(real)}", f"cannot run on mcu = {_fmt(mcu)}: "
+                            + _MCU_WHY.get(mcu, f"{mcu} runs real = {' or '.join(MCUS[mcu])} only"))
+        return Target(real, tier, max_error, mcu)
 
 
-__all__ = ["Actuator", "Range", "Outputs", "Target", "Scene", "SceneError", "FIELDS", "replace"]
+__all__ = ["Actuator", "Range", "Outputs", "Target", "Scene", "SceneError", "FIELDS", "MCUS", "DEFAULT_MCU",
+           "target_changes", "replace"]

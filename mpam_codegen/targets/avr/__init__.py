@@ -1,6 +1,6 @@
-"""Build and run a generated float scene on a simulated ATmega2560 (avr-gcc + simavr).
+"""The ATmega2560 target: avr-gcc, simavr at 16 MHz; its harness and driver (``targets/avr``).
 
-Standard library + numpy only; deliberately independent of the rest of the package.
+Standard library + numpy only (and :mod:`mpam_codegen.targets`' runner and description).
 
 Typical use::
 
@@ -8,12 +8,14 @@ Typical use::
     forward_rows, inverse_rows = run_firmware(elf)
     fp = model_footprint("my_scene", "generated", "build/avr")
 
-The firmware is ``mpam_codegen/targets/avr/harness.c`` (see its header for the UART protocol),
-built with ``mpam_codegen/targets/avr/Makefile``.  Inputs are written as IEEE-754 float32 bit
-patterns into ``inputs.h`` (PROGMEM tables); outputs come back as bit patterns too, so
-values are exact.  Long input lists are split into several firmware images ("chunks"),
-built and run transparently; ``build_firmware`` returns the first image and records the
-others in a JSON manifest next to it (``harness_<scene>.json``).
+The firmware is ``targets/avr/harness.c`` (see its header for the UART protocol; an
+end-effector scene: the same file with ``-DHARNESS_EFFECTOR``, ``kind="effector"``),
+compiled with the flags of :data:`TARGET` directly from Python (no ``make``).  Inputs are
+written as IEEE-754 float32 bit patterns into ``inputs.h`` (PROGMEM tables); outputs come
+back as bit patterns too (:mod:`.uart`, the one parser of the harness's output), so values
+are exact.  Long input lists are split into several firmware images ("chunks"), built and
+run transparently; ``build_firmware`` returns the first image and records all of them in a
+JSON manifest next to it (``harness_<scene>.json``).
 """
 
 from __future__ import annotations
@@ -25,28 +27,37 @@ import os
 import re
 import shutil
 import struct
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from mpam_codegen.targets import runner
+from mpam_codegen.targets.avr.uart import Layout, UartError, hex_to_float, parse, uart_lines
+from mpam_codegen.targets.base import Target, compile_c
+
 __all__ = [
+    "TARGET",
     "AvrError",
     "AvrToolchainMissing",
     "AvrBuildError",
     "AvrRunError",
     "AvrRun",
+    "Layout",
     "check_toolchain",
     "parse_scene_header",
     "build_firmware",
     "run_firmware",
     "run_firmware_report",
+    "run_images",
     "model_footprint",
+    "uart_lines",
+    "hex_to_float",
     "SIMAVR_MCU",
     "F_CPU",
     "DEFAULT_CHUNK_SIZE",
+    "APT_PACKAGES",
 ]
 
 SIMAVR_MCU = "atmega2560"
@@ -54,10 +65,33 @@ F_CPU = 16_000_000
 DEFAULT_CHUNK_SIZE = 256          # inputs per firmware image
 MAX_CHUNK_SIZE = 4096             # PROGMEM tables must stay well inside the low 64 KiB
 APT_PACKAGES = "gcc-avr avr-libc simavr"
-REQUIRED_TOOLS = ("avr-gcc", "avr-size", "avr-nm", "avr-objdump", "simavr", "make")
+REQUIRED_TOOLS = ("avr-gcc", "avr-size", "avr-nm", "avr-objdump", "simavr")
+
+#: The ATmega2560 at 16 MHz: avr-gcc -Os, C99, strict warnings as errors; run in simavr.
+TARGET = Target(
+    name="atmega2560",
+    mcu=SIMAVR_MCU,
+    cc="avr-gcc",
+    cflags=(f"-mmcu={SIMAVR_MCU}", "-Os", "-std=c99", "-fstack-usage", f"-DF_CPU={F_CPU}UL"),
+    strict=("-Wall", "-Wextra", "-Wdouble-promotion", "-Werror"),
+    sanitize=(),
+    ldflags=(f"-mmcu={SIMAVR_MCU}",),
+    ldlibs=("-lm",),
+    folder=Path(__file__).resolve().parent,
+    harness=("harness.c", "harness_common.h"),
+    runner="simavr",
+    run_args=("-m", SIMAVR_MCU, "-f", str(F_CPU)),
+    f_cpu=F_CPU,
+    reals=("float",),
+    tools=REQUIRED_TOOLS,
+    packages=APT_PACKAGES,
+)
 
 KIND_FORWARD = 0
 KIND_INVERSE = 1
+
+#: Harness kind -> (image prefix, extra defines, numbers per input).
+KINDS = {"actuator": ("harness", (), 1), "effector": ("effector_harness", ("-DHARNESS_EFFECTOR",), 3)}
 
 _MALLOC_NAMES = ("malloc", "free", "calloc", "realloc")
 
@@ -68,8 +102,13 @@ class AvrError(RuntimeError):
     """Base class of the errors raised by this module."""
 
 
-class AvrToolchainMissing(AvrError):
-    """avr-gcc / avr-libc / simavr (or avr-size, avr-nm, make) are not installed."""
+class AvrToolchainMissing(AvrError, runner.ToolMissing):
+    """avr-gcc / avr-libc / simavr (or avr-size, avr-nm, avr-objdump) are not installed.
+
+    The message is one line naming the program and the Debian packages."""
+
+    def __init__(self, tool: str, detail: str = ""):
+        runner.ToolMissing.__init__(self, tool, APT_PACKAGES, detail)
 
 
 class AvrBuildError(AvrError):
@@ -91,38 +130,28 @@ class AvrRunError(AvrError):
 # ------------------------------------------------------------------------ toolchain
 
 def harness_dir() -> Path:
-    """Directory holding harness.c and the Makefile (override: MPAM_AVR_HARNESS_DIR)."""
-    env = os.environ.get("MPAM_AVR_HARNESS_DIR")
-    if env:
-        return Path(env).resolve()
-    return Path(__file__).resolve().parent
+    """Directory holding harness.c and harness_common.h."""
+    return TARGET.folder
 
 
 def check_toolchain() -> Dict[str, str]:
-    """Return {tool: path}; raise AvrToolchainMissing naming the Debian packages."""
-    found = {t: shutil.which(t) for t in REQUIRED_TOOLS}
+    """Return {tool: path}; raise AvrToolchainMissing (one line naming the Debian packages)."""
+    found = {t: runner.which(t) for t in REQUIRED_TOOLS}
     missing = [t for t, p in found.items() if p is None]
     if missing:
-        pkgs = APT_PACKAGES + (" make" if "make" in missing else "")
-        raise AvrToolchainMissing(
-            "AVR toolchain missing: " + ", ".join(missing) + " not found on PATH. "
-            f"Install the Debian packages: apt-get install {pkgs}"
-        )
+        raise AvrToolchainMissing(", ".join(missing), "not on PATH")
     # avr-libc is a separate package from gcc-avr: check that its headers are there.
-    probe = subprocess.run(
-        [found["avr-gcc"], f"-mmcu={SIMAVR_MCU}", "-E", "-x", "c", "-o", os.devnull, "-"],
-        input="#include <avr/io.h>\n#include <avr/pgmspace.h>\n",
-        capture_output=True, text=True,
-    )
+    try:
+        probe = runner.run([found["avr-gcc"], f"-mmcu={SIMAVR_MCU}", "-E", "-x", "c", "-o", os.devnull, "-"],
+                           input="#include <avr/io.h>\n#include <avr/pgmspace.h>\n", timeout=60)
+    except runner.Timeout as exc:
+        raise AvrError(f"probing avr-libc: {exc}") from None
     if probe.returncode != 0:
-        raise AvrToolchainMissing(
-            "AVR toolchain incomplete: avr-gcc cannot find the avr-libc headers "
-            f"({probe.stderr.strip()}). Install the Debian packages: "
-            f"apt-get install {APT_PACKAGES}"
-        )
-    hd = harness_dir()
-    if not (hd / "harness.c").is_file() or not (hd / "Makefile").is_file():
-        raise AvrError(f"AVR harness sources not found in {hd}")
+        first = (probe.stderr.strip().splitlines() or ["no output"])[0]
+        raise AvrToolchainMissing("avr-libc", f"avr-gcc cannot find <avr/io.h>: {first}")
+    for f in TARGET.harness:
+        if not (TARGET.folder / f).is_file():
+            raise AvrError(f"AVR harness source {TARGET.folder / f} not found")
     return {t: str(p) for t, p in found.items()}
 
 
@@ -134,6 +163,7 @@ class SceneHeader:
     fields: Tuple[str, ...]
     has_inverse: bool
     real: Optional[str]
+    has_jacobian: bool = False
 
 
 def _header_text(path: Path) -> str:
@@ -143,8 +173,13 @@ def _header_text(path: Path) -> str:
     return text.replace("\\\n", " ")                         # line continuations
 
 
+def _flag(text: str, macro: str) -> bool:
+    m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(macro)}[ \t]+\(?\s*(\d+)", text, flags=re.M)
+    return bool(m and int(m.group(1)))
+
+
 def parse_scene_header(header: Path | str, scene_name: Optional[str] = None) -> SceneHeader:
-    """Field names (from <NAME>_FIELDS(X)), <NAME>_HAS_INVERSE and the real type."""
+    """Field names (from <NAME>_FIELDS(X)), <NAME>_HAS_INVERSE, <NAME>_HAS_JACOBIAN, the real type."""
     header = Path(header)
     name = scene_name or header.stem
     up = name.upper()
@@ -160,10 +195,17 @@ def parse_scene_header(header: Path | str, scene_name: Optional[str] = None) -> 
     m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(up)}_NFIELDS[ \t]+\(?\s*(\d+)", text, flags=re.M)
     if m and int(m.group(1)) != len(fields):
         raise AvrError(f"{header}: {up}_NFIELDS = {m.group(1)} but {up}_FIELDS has {len(fields)}")
-    m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(up)}_HAS_INVERSE[ \t]+\(?\s*(\d+)", text, flags=re.M)
-    has_inverse = bool(m and int(m.group(1)))
     m = re.search(rf"typedef\s+([\w ]+?)\s+{re.escape(name)}_real\s*;", text)
-    return SceneHeader(name, fields, has_inverse, m.group(1) if m else None)
+    return SceneHeader(name, fields, _flag(text, f"{up}_HAS_INVERSE"), m.group(1) if m else None,
+                       _flag(text, f"{up}_HAS_JACOBIAN"))
+
+
+def layouts(kind: str, hdr: SceneHeader) -> Tuple[Layout, Layout]:
+    """The columns of the harness's ``f`` and ``i`` lines for a scene of ``kind``."""
+    if kind == "actuator":
+        return Layout(("stage",), tuple(hdr.fields)), Layout((), ("p_i",))
+    jac = tuple(f"J{r}{c}" for r in range(3) for c in range(3)) if hdr.has_jacobian else ()
+    return (Layout((), ("x", "y", "z") + jac + ("dl1", "dl2", "dl3")), Layout((), ("p1", "p2", "p3")))
 
 
 # ---------------------------------------------------------------------------- build
@@ -174,9 +216,11 @@ def _float32_bits(values: Iterable[float]) -> np.ndarray:
     return arr.view(np.uint32)
 
 
-def _write_inputs_h(path: Path, scene: str, kinds: Sequence[int], bits: Sequence[int],
+def _write_inputs_h(path: Path, scene: str, kinds: Sequence[int], bits: Sequence[Sequence[int]],
                     chunk: int, nchunks: int) -> None:
+    """inputs.h: the kinds and the float32 bit patterns, one row of ``arity`` numbers per input."""
     n = len(kinds)
+    arity = len(bits[0]) if n else 1
     lines = [
         f"/* Generated by mpam_codegen.targets.avr for scene {scene}, chunk {chunk + 1}/{nchunks}. */",
         "#include <stdint.h>",
@@ -187,32 +231,22 @@ def _write_inputs_h(path: Path, scene: str, kinds: Sequence[int], bits: Sequence
     for i in range(0, n, 32):
         lines.append("    " + ", ".join(str(int(k)) for k in kinds[i:i + 32]) + ",")
     lines.append("};")
-    lines.append(f"static const uint32_t harness_inputs[{n}] PROGMEM = {{")
-    for k, b in zip(kinds, bits):
-        v = struct.unpack("<f", struct.pack("<I", int(b)))[0]
-        lines.append(f"    0x{int(b):08x}UL,  /* {'i' if k else 'f'} {v!r} */")
+    lines.append(f"static const uint32_t harness_inputs[{n}]{'' if arity == 1 else f'[{arity}]'} PROGMEM = {{")
+    for k, row in zip(kinds, bits):
+        vals = ", ".join(repr(struct.unpack("<f", struct.pack("<I", int(b)))[0]) for b in row)
+        words = ", ".join(f"0x{int(b):08x}UL" for b in row)
+        lines.append(f"    {words if arity == 1 else '{' + words + '}'},  /* {'i' if k else 'f'} {vals} */")
     lines.append("};")
     text = "\n".join(lines) + "\n"
     if not path.exists() or path.read_text() != text:
         path.write_text(text)
 
 
-def _make(args: List[str], what: str) -> str:
-    cmd = ["make", "--no-print-directory", "-C", str(harness_dir())] + args
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    out = (proc.stdout + proc.stderr).strip()
-    if proc.returncode != 0:
-        raise AvrBuildError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}", out)
-    return out
-
-
-def _make_vars(scene: str, gen_dir: Path, out: Path, model_out: Path,
-               inputs: Optional[Path] = None) -> List[str]:
-    v = [f"SCENE={scene}", f"SCENE_UC={scene.upper()}", f"GEN={gen_dir}", f"OUT={out}",
-         f"MODEL_OUT={model_out}"]
-    if inputs is not None:
-        v.append(f"INPUTS={inputs}")
-    return v
+def _cc(args: List[str], what: str) -> str:
+    try:
+        return compile_c(TARGET, args, what, timeout=300.0, error=AvrBuildError)
+    except runner.Timeout as exc:
+        raise AvrBuildError(f"{what}: {exc}", exc.stdout + exc.stderr) from None
 
 
 def _check_scene(scene_name: str, gen_dir: Path) -> SceneHeader:
@@ -222,31 +256,39 @@ def _check_scene(scene_name: str, gen_dir: Path) -> SceneHeader:
         if not (gen_dir / f"{scene_name}{ext}").is_file():
             raise FileNotFoundError(f"{gen_dir / (scene_name + ext)} not found")
     hdr = parse_scene_header(gen_dir / f"{scene_name}.h", scene_name)
-    if hdr.real is not None and hdr.real.strip() not in ("float",):
+    if hdr.real is not None and hdr.real.strip() not in TARGET.reals:
         raise AvrError(f"scene {scene_name}: {scene_name}_real is {hdr.real!r}; "
-                       "only float scenes are built for AVR")
+                       f"only {' or '.join(TARGET.reals)} scenes are built for {TARGET.name} "
+                       "(avr-gcc's double is 32 bits)")
     return hdr
 
 
-def _model_stamp(scene: str, gen_dir: Path) -> str:
+def _model_args(scene: str, gen_dir: Path, obj: Path) -> List[str]:
+    """avr-gcc <flags> -I<gen> -c <scene>.c -o <scene>_model.o (-fstack-usage: <scene>_model.su)."""
+    return [*TARGET.flags(), f"-I{gen_dir}", "-c", str(gen_dir / f"{scene}.c"), "-o", str(obj)]
+
+
+def _model_stamp(scene: str, gen_dir: Path, args: Sequence[str]) -> str:
     h = hashlib.sha256()
     h.update(str(gen_dir).encode())
-    for p in (gen_dir / f"{scene}.c", gen_dir / f"{scene}.h", harness_dir() / "Makefile"):
+    h.update("\0".join([TARGET.cc, *args]).encode())
+    for p in (gen_dir / f"{scene}.c", gen_dir / f"{scene}.h"):
         h.update(p.read_bytes())
     return h.hexdigest()
 
 
 def _ensure_model_object(scene: str, gen_dir: Path, out_dir: Path) -> Tuple[Path, str]:
-    """Build (or reuse, if the sources are byte-identical) <scene>_model.o in out_dir."""
+    """Build (or reuse, if the sources and flags are the same) <scene>_model.o in out_dir."""
     obj = out_dir / f"{scene}_model.o"
     su = out_dir / f"{scene}_model.su"
     stamp = out_dir / f"{scene}_model.stamp"
-    want = _model_stamp(scene, gen_dir)
-    if not (obj.is_file() and su.is_file() and stamp.is_file() and stamp.read_text() == want):
-        for p in (obj, su, stamp):
-            p.unlink(missing_ok=True)
-    log = _make(_make_vars(scene, gen_dir, out_dir, out_dir) + ["model"],
-                f"compiling {scene}.c for {SIMAVR_MCU}")
+    args = _model_args(scene, gen_dir, obj)
+    want = _model_stamp(scene, gen_dir, args)
+    if obj.is_file() and su.is_file() and stamp.is_file() and stamp.read_text() == want:
+        return obj, f"{obj.name}: up to date"
+    for p in (obj, su, stamp):
+        p.unlink(missing_ok=True)
+    log = _cc(args, f"compiling {scene}.c for {SIMAVR_MCU}")
     stamp.write_text(want)
     return obj, log
 
@@ -255,16 +297,21 @@ def _manifest_path(elf: Path) -> Path:
     return elf.with_suffix(".json")
 
 
-def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable[float],
-                   inverse_inputs: Iterable[float] = (), *,
+def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
+                   inverse_inputs: Iterable = (), *, kind: str = "actuator",
                    chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
     """Write inputs.h and build the harness firmware; return the ELF path.
 
-    Inputs are converted to float32.  The firmware evaluates all forward inputs, then
-    all inverse inputs.  More than ``chunk_size`` inputs give several images (the extra
-    ones in ``out_dir/chunk_NNN/``), listed in the manifest next to the returned ELF;
-    ``run_firmware`` runs them all.  Raises AvrBuildError (with the compiler output).
+    ``kind="actuator"``: one float per input; ``kind="effector"``: three (a pressure triple
+    forward, a tip inverse), rows of an (N, 3) array.  Inputs are converted to float32.
+    The firmware evaluates all forward inputs, then all inverse inputs.  More than
+    ``chunk_size`` inputs give several images (the extra ones in ``out_dir/chunk_NNN/``),
+    listed in the manifest next to the returned ELF; ``run_firmware`` runs them all.
+    Raises AvrBuildError (with the compiler output), AvrToolchainMissing.
     """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, not {kind!r}")
+    prefix, defines, arity = KINDS[kind]
     check_toolchain()
     gen_dir = Path(gen_dir).resolve()
     out_dir = Path(out_dir).resolve()
@@ -272,21 +319,22 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable[f
     hdr = _check_scene(scene_name, gen_dir)
     if not 1 <= int(chunk_size) <= MAX_CHUNK_SIZE:
         raise ValueError(f"chunk_size must be in 1..{MAX_CHUNK_SIZE}")
-    fbits = _float32_bits(forward_inputs)
-    ibits = _float32_bits(inverse_inputs)
+    fbits = _float32_bits(forward_inputs).reshape(-1, arity)
+    ibits = _float32_bits(inverse_inputs).reshape(-1, arity)
     if len(ibits) and not hdr.has_inverse:
         raise ValueError(f"scene {scene_name} has {scene_name.upper()}_HAS_INVERSE 0 "
                          "but inverse inputs were given")
     kinds = [KIND_FORWARD] * len(fbits) + [KIND_INVERSE] * len(ibits)
-    bits = [int(b) for b in fbits] + [int(b) for b in ibits]
+    bits = [[int(b) for b in r] for r in fbits] + [[int(b) for b in r] for r in ibits]
     if not kinds:
         raise ValueError("no inputs given")
 
     _, model_log = _ensure_model_object(scene_name, gen_dir, out_dir)
+    model_o = out_dir / f"{scene_name}_model.o"
 
     starts = list(range(0, len(kinds), int(chunk_size)))
     chunk_dirs = [out_dir if c == 0 else out_dir / f"chunk_{c:03d}" for c in range(len(starts))]
-    elf0 = out_dir / f"harness_{scene_name}.elf"
+    elf0 = out_dir / f"{prefix}_{scene_name}.elf"
     manifest = _manifest_path(elf0)
     manifest.unlink(missing_ok=True)
     # Stale chunk directories of an earlier, longer input list.
@@ -301,10 +349,14 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable[f
         e = min(s + int(chunk_size), len(kinds))
         inputs_h = d / "inputs.h"
         _write_inputs_h(inputs_h, scene_name, kinds[s:e], bits[s:e], c, len(starts))
-        for stale in (d / f"harness_{scene_name}.o", d / f"harness_{scene_name}.elf"):
+        obj, elf = d / f"{prefix}_{scene_name}.o", d / f"{prefix}_{scene_name}.elf"
+        for stale in (obj, elf):
             stale.unlink(missing_ok=True)
-        return _make(_make_vars(scene_name, gen_dir, d, out_dir, inputs_h) + ["all"],
-                     f"building the AVR harness for {scene_name} (chunk {c + 1}/{len(starts)})")
+        what = f"building the AVR {kind} harness for {scene_name} (chunk {c + 1}/{len(starts)})"
+        log = _cc([*TARGET.flags(), *defines, f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}",
+                   f"-I{gen_dir}", "-include", str(inputs_h), "-c", str(TARGET.harness_c), "-o", str(obj)], what)
+        log += "\n" + _cc([*TARGET.ldflags, str(obj), str(model_o), "-o", str(elf), *TARGET.ldlibs], what)
+        return log
 
     logs = [build_chunk(0)]
     if len(starts) > 1:
@@ -312,22 +364,35 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable[f
             logs += list(ex.map(build_chunk, range(1, len(starts))))
 
     (out_dir / "build.log").write_text(model_log + "\n" + "\n".join(logs) + "\n")
+    fwd_layout, inv_layout = layouts(kind, hdr)
     chunks = []
     for c, s in enumerate(starts):
         e = min(s + int(chunk_size), len(kinds))
         chunks.append({
-            "elf": os.path.relpath(chunk_dirs[c] / f"harness_{scene_name}.elf", out_dir),
+            "elf": os.path.relpath(chunk_dirs[c] / f"{prefix}_{scene_name}.elf", out_dir),
             "n_forward": sum(1 for k in kinds[s:e] if k == KIND_FORWARD),
             "n_inverse": sum(1 for k in kinds[s:e] if k == KIND_INVERSE),
         })
     manifest.write_text(json.dumps({
         "scene": scene_name,
+        "kind": kind,
         "header": str(gen_dir / f"{scene_name}.h"),
         "fields": list(hdr.fields),
         "has_inverse": hdr.has_inverse,
+        "forward": {"ints": list(fwd_layout.ints), "reals": list(fwd_layout.reals)},
+        "inverse": {"ints": list(inv_layout.ints), "reals": list(inv_layout.reals)},
         "chunks": chunks,
     }, indent=1))
     return elf0
+
+
+def firmware_images(elf) -> List[Path]:
+    """Every image of a (possibly chunked) build, from the manifest next to ``elf``."""
+    elf = Path(elf).resolve()
+    man = _manifest_path(elf)
+    if not man.is_file():
+        return [elf]
+    return [(elf.parent / c["elf"]).resolve() for c in json.loads(man.read_text())["chunks"]]
 
 
 # ------------------------------------------------------------------------------ run
@@ -346,115 +411,52 @@ class AvrRun:
     outputs: List[str] = field(default_factory=list)   # raw simavr output per chunk
 
 
-_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
-# simavr 1.6 prints UART0 bytes via AVR_LOG(LOG_OUTPUT, FONT_GREEN "%s\n" FONT_DEFAULT):
-# buffered until '\n' or 256 bytes, control characters (our '\n') shown as '.'.
-_GREEN_CHUNK = re.compile(r"\x1b\[32m(.*?)\n\x1b\[0m", re.S)
-_LINE = re.compile(r"(?:^|\s)((?:[fiose]\s.*)|done)\s*$")
-
-
-def _uart_lines(output: str) -> List[str]:
-    chunks = _GREEN_CHUNK.findall(output)
-    if chunks:
-        stream = "".join(chunks).replace("\n", ".")
-        raw = stream.split(".")
-    else:                      # other simavr builds: plain lines, maybe prefixed
-        raw = re.split(r"[\n.]", _ANSI.sub("", output))
-    lines = []
-    for r in raw:
-        m = _LINE.search(_ANSI.sub("", r).strip())
-        if m:
-            lines.append(m.group(1).strip())
-    return lines
-
-
-def _hex_to_float(h: str) -> float:
-    if not re.fullmatch(r"[0-9a-fA-F]{8}", h):
-        raise ValueError(f"bad hex32 {h!r}")
-    return struct.unpack("<f", struct.pack("<I", int(h, 16)))[0]
-
-
-def _parse_output(output: str, fields: Sequence[str]) -> AvrRun:
-    run = AvrRun(outputs=[output])
-    done = False
-    for line in _uart_lines(output):
-        tok = line.split()
-        try:
-            if tok[0] == "f":
-                if len(tok) != 4 + len(fields):
-                    raise ValueError(f"expected {4 + len(fields)} tokens")
-                row: Dict[str, float] = {"status": int(tok[1]), "stage": int(tok[2])}
-                for name, h in zip(fields, tok[3:3 + len(fields)]):
-                    row[name] = _hex_to_float(h)
-                row["cycles"] = int(tok[-1])
-                run.forward.append(row)
-            elif tok[0] == "i":
-                if len(tok) != 4:
-                    raise ValueError("expected 4 tokens")
-                run.inverse.append({"status": int(tok[1]), "p_i": _hex_to_float(tok[2]),
-                                    "cycles": int(tok[3])})
-            elif tok[0] == "o":
-                run.overhead_forward, run.overhead_inverse, run.isr_cycles = map(int, tok[1:4])
-            elif tok[0] == "s":
-                run.stack_below_main, run.stack_below_call = map(int, tok[1:3])
-            elif tok[0] == "e":
-                raise AvrRunError(f"firmware error: {line}", output)
-            elif tok[0] == "done":
-                done = True
-        except (ValueError, IndexError) as exc:
-            raise AvrRunError(f"cannot parse UART line {line!r}: {exc}", output) from None
-    if not done:
-        raise AvrRunError("firmware did not print 'done' (crash or early exit)", output)
-    return run
-
-
-def _run_one(elf: Path, fields: Sequence[str], timeout: float) -> AvrRun:
-    simavr = shutil.which("simavr")
-    if simavr is None:
-        check_toolchain()
-    cmd = [simavr, "-m", SIMAVR_MCU, "-f", str(F_CPU), str(elf)]
+def _parse_output(output: str, forward: Layout, inverse: Layout) -> AvrRun:
     try:
-        proc = subprocess.run(cmd, capture_output=True, timeout=timeout)
-    except subprocess.TimeoutExpired as exc:
-        out = ((exc.stdout or b"") + (exc.stderr or b"")).decode("latin-1")
+        u = parse(output, forward, inverse)
+    except UartError as exc:
+        raise AvrRunError(str(exc), output[-4000:]) from None
+    return AvrRun(forward=u.forward, inverse=u.inverse, overhead_forward=u.overhead[0],
+                  overhead_inverse=u.overhead[1], isr_cycles=u.overhead[2],
+                  stack_below_main=u.stack[0], stack_below_call=u.stack[1], outputs=[output])
+
+
+def _run_one(elf: Path, forward: Layout, inverse: Layout, timeout: float) -> AvrRun:
+    if runner.which("simavr") is None:
+        check_toolchain()
+    cmd = TARGET.run_command(elf)
+    try:
+        proc = runner.run(cmd, timeout=timeout, text=False, packages=APT_PACKAGES)
+    except runner.Timeout as exc:
         raise AvrRunError(f"simavr timed out after {timeout:.0f} s (firmware hang?): "
-                          f"{' '.join(cmd)}", out[-4000:]) from None
-    out = (proc.stdout + proc.stderr).decode("latin-1")
+                          f"{' '.join(cmd)}", (exc.stdout + exc.stderr)[-4000:]) from None
+    out = proc.stdout + proc.stderr
     if proc.returncode != 0:
         raise AvrRunError(f"simavr exited with {proc.returncode}: {' '.join(cmd)}", out[-4000:])
-    return _parse_output(out, fields)
+    return _parse_output(out, forward, inverse)
 
 
-def run_firmware_report(elf, *, fields: Optional[Sequence[str]] = None,
-                        timeout: Optional[float] = None) -> AvrRun:
-    """Run the firmware image(s) in simavr; return rows plus calibration and stack data.
+def run_images(elfs: Sequence[Path], forward: Layout, inverse: Layout, *,
+               timeout: float = 30.0, expect: Optional[Sequence[Tuple[Optional[int], Optional[int]]]] = None
+               ) -> AvrRun:
+    """Run firmware images in simavr (in parallel) and concatenate what they report, in order.
 
-    ``fields`` defaults to the manifest written by build_firmware (from the header's
-    <NAME>_FIELDS).  ``timeout`` is per image (default 30 s + 0.25 s per input).
+    ``timeout`` is per image; ``expect`` gives, per image, the number of forward and inverse
+    rows it must print (None: not checked).  Overheads are the first image's, stack peaks
+    the maximum over the images.
     """
-    elf = Path(elf).resolve()
-    if not elf.is_file():
-        raise FileNotFoundError(elf)
-    man_path = _manifest_path(elf)
-    if man_path.is_file():
-        man = json.loads(man_path.read_text())
-        chunks = man["chunks"]
-        if fields is None:
-            fields = man["fields"]
-    else:
-        if fields is None:
-            raise AvrError(f"{man_path} not found: pass fields=")
-        chunks = [{"elf": elf.name, "n_forward": None, "n_inverse": None}]
-    elfs = [(elf.parent / c["elf"]).resolve() for c in chunks]
+    elfs = [Path(e).resolve() for e in elfs]
+    for e in elfs:
+        if not e.is_file():
+            raise FileNotFoundError(e)
 
     def one(i: int) -> AvrRun:
-        n = (chunks[i]["n_forward"] or 0) + (chunks[i]["n_inverse"] or 0)
-        r = _run_one(elfs[i], fields, timeout if timeout is not None else 30.0 + 0.25 * n)
-        for key, got in (("n_forward", r.forward), ("n_inverse", r.inverse)):
-            want = chunks[i][key]
-            if want is not None and want != len(got):
-                raise AvrRunError(f"{elfs[i].name}: expected {want} {key[2:]} rows, got {len(got)}",
-                                  r.outputs[0][-4000:])
+        r = _run_one(elfs[i], forward, inverse, timeout)
+        if expect is not None:
+            for want, got, what in zip(expect[i], (r.forward, r.inverse), ("forward", "inverse")):
+                if want is not None and want != len(got):
+                    raise AvrRunError(f"{elfs[i].name}: expected {want} {what} rows, got {len(got)}",
+                                      r.outputs[0][-4000:])
         return r
 
     if len(elfs) == 1:
@@ -474,6 +476,36 @@ def run_firmware_report(elf, *, fields: Optional[Sequence[str]] = None,
     return total
 
 
+def run_firmware_report(elf, *, fields: Optional[Sequence[str]] = None,
+                        timeout: Optional[float] = None) -> AvrRun:
+    """Run the firmware image(s) in simavr; return rows plus calibration and stack data.
+
+    The columns of the rows come from the manifest written by build_firmware (the header's
+    <NAME>_FIELDS for an actuator); without a manifest ``fields`` names an actuator's
+    fields.  ``timeout`` is per image (default 30 s + 0.25 s per input).
+    """
+    elf = Path(elf).resolve()
+    if not elf.is_file():
+        raise FileNotFoundError(elf)
+    man_path = _manifest_path(elf)
+    if man_path.is_file():
+        man = json.loads(man_path.read_text())
+        chunks = man["chunks"]
+        fwd = Layout(tuple(man["forward"]["ints"]), tuple(man["forward"]["reals"]))
+        inv = Layout(tuple(man["inverse"]["ints"]), tuple(man["inverse"]["reals"]))
+        if fields is not None:
+            fwd = Layout(fwd.ints, tuple(fields))
+    else:
+        if fields is None:
+            raise AvrError(f"{man_path} not found: pass fields=")
+        chunks = [{"elf": elf.name, "n_forward": None, "n_inverse": None}]
+        fwd, inv = Layout(("stage",), tuple(fields)), Layout((), ("p_i",))
+    elfs = [(elf.parent / c["elf"]).resolve() for c in chunks]
+    n = max((c["n_forward"] or 0) + (c["n_inverse"] or 0) for c in chunks)
+    return run_images(elfs, fwd, inv, timeout=timeout if timeout is not None else 30.0 + 0.25 * n,
+                      expect=[(c["n_forward"], c["n_inverse"]) for c in chunks])
+
+
 def run_firmware(elf, *, fields: Optional[Sequence[str]] = None,
                  timeout: Optional[float] = None) -> Tuple[List[dict], List[dict]]:
     """Run in ``simavr -m atmega2560 -f 16000000``; return (forward_rows, inverse_rows).
@@ -489,7 +521,10 @@ def run_firmware(elf, *, fields: Optional[Sequence[str]] = None,
 # ------------------------------------------------------------------------ footprint
 
 def _tool(name: str, *args: str) -> str:
-    proc = subprocess.run([name, *args], capture_output=True, text=True)
+    try:
+        proc = runner.run([name, *args], timeout=120, packages=APT_PACKAGES)
+    except runner.Timeout as exc:
+        raise AvrError(str(exc)) from None
     if proc.returncode != 0:
         raise AvrError(f"{name} {' '.join(args)} failed: {proc.stderr.strip()}")
     return proc.stdout

@@ -1,8 +1,8 @@
 /*
- * What the AVR test harnesses (harness.c, effector_harness.c) share: UART0 output,
+ * What the AVR test harness (harness.c, actuator and -DHARNESS_EFFECTOR) uses: UART0 output,
  * Timer1 timing with an overflow counter, the overflow-ISR cost calibration, the
- * stack painting, and the end of the run. Included by each harness after its scene
- * header; every function is static (inline where a harness may not use it).
+ * stack painting, and the end of the run. Included by the harness after its scene
+ * header; every function is static (inline where a variant may not use it).
  *
  * Timing: Timer1 at clk/1 plus an overflow counter (TIMER1_OVF ISR). TIMER_STOP turns
  * interrupts off first so an overflow after the TCNT1 read is not counted by the ISR; a

@@ -1,8 +1,9 @@
-"""Python driver for the generic host C harness (``mpam_codegen/targets/host``).
+"""The host target: gcc on the build machine; its harness and driver (``targets/host``).
 
-The harness (``mpam_codegen/targets/host/harness.c``) is compiled against one generated
-scene (``<gen_dir>/<name>.h`` + ``<gen_dir>/<name>.c``, see ``docs/contract.md``)
-and reads one command per line:
+The harness (``targets/host/harness.c``) is compiled against one generated scene
+(``<gen_dir>/<name>.h`` + ``<gen_dir>/<name>.c``, see ``docs/contract.md``), directly with
+the flags of :data:`TARGET` (no ``make``), and reads one command per line.  An actuator
+(``kind="actuator"``):
 
 ``f <p>``   forward at pressure ``p``  -> ``f <status> <stage> <field1> ...``
 ``i <dl>``  inverse at displacement ``dl`` -> ``i <status> <p_i>`` (``i -1`` if
@@ -10,27 +11,37 @@ and reads one command per line:
 ``n``       -> ``n <field1> <field2> ...`` (the names compiled into the harness)
 ``t``       -> ``t <sizeof(real)> <has_inverse> <P_MIN> <P_MAX>``
 
+An end-effector (``kind="effector"``, the same file with ``-DHARNESS_EFFECTOR``): ``f p1 p2 p3``,
+``i x y z``, ``t`` (see the harness; :mod:`mpam_codegen.check.effector` reads its lines).
+
 Inputs are written with :meth:`float.hex` (exact), reals come back as ``%.17g``
 of the value cast to double (exact as well), so every number crosses the
 process boundary without rounding, except the intended conversion of the
 input double to the scene's ``<name>_real`` inside the harness.
 
-This module only depends on the standard library and numpy.
+The host bench (``targets/host/bench.c``, :func:`build_bench`) is built with the same
+flags plus ``-D_POSIX_C_SOURCE=199309L`` (``clock_gettime`` under ``-std=c99``).
+
+Every command runs through :func:`mpam_codegen.targets.runner.run` (clean environment,
+timeout, process-group kill; the sanitizer settings for a sanitized harness).
 """
 
 from __future__ import annotations
 
 import math
-import os
 import re
 import signal
-import subprocess
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from mpam_codegen.spec import contract
+from mpam_codegen.targets import runner
+from mpam_codegen.targets.base import Target, compile_c
+
 __all__ = [
+    "TARGET",
     "HarnessError",
     "HARNESS_DIR",
     "DEFAULT_TIMEOUT",
@@ -40,6 +51,8 @@ __all__ = [
     "STATUS_NOT_FINITE",
     "STATUS_NO_INVERSE",
     "build_harness",
+    "build_bench",
+    "run_lines",
     "fields_from_header",
     "harness_fields",
     "harness_info",
@@ -48,18 +61,43 @@ __all__ = [
     "as_arrays",
 ]
 
-#: Directory holding ``harness.c`` and its ``Makefile``.
+#: Directory holding ``harness.c`` and ``bench.c``.
 HARNESS_DIR = Path(__file__).resolve().parent
 
-#: Seconds allowed for every subprocess (make / gcc / the harness).
+#: Seconds allowed for every subprocess (gcc / the harness).
 DEFAULT_TIMEOUT = 60.0
 
-STATUS_OK = 0
-STATUS_BELOW_RANGE = 1
-STATUS_ABOVE_RANGE = 2
-STATUS_NOT_FINITE = 3
-#: Status reported by the harness for an ``i`` line when the scene has no inverse.
+#: The host: gcc -O2, C99, strict warnings as errors; ASan + UBSan for the sanitized build.
+TARGET = Target(
+    name="host",
+    mcu=None,
+    cc="/usr/bin/gcc" if Path("/usr/bin/gcc").exists() else "gcc",
+    cflags=("-O2", "-std=c99"),
+    strict=("-Wall", "-Wextra", "-Wpedantic", "-Wdouble-promotion", "-Werror"),
+    sanitize=("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"),
+    ldflags=(),
+    ldlibs=("-lm",),
+    folder=HARNESS_DIR,
+    harness=("harness.c", "bench.c"),
+    runner="native",
+    reals=("float", "double"),
+    tools=("gcc",),
+    packages="gcc",
+)
+
+#: Extra define of the bench (``clock_gettime`` and ``CLOCK_MONOTONIC`` under ``-std=c99``).
+BENCH_DEFINES = ("-D_POSIX_C_SOURCE=199309L",)
+
+STATUS_OK = contract.OK
+STATUS_BELOW_RANGE = contract.BELOW_RANGE
+STATUS_ABOVE_RANGE = contract.ABOVE_RANGE
+STATUS_NOT_FINITE = contract.NOT_FINITE
+#: Status reported by the harness for an ``i`` line when the scene has no inverse
+#: (a harness convention, not a code of the C contract).
 STATUS_NO_INVERSE = -1
+
+#: Harness kind -> (executable prefix, extra defines).
+KINDS = {"actuator": ("harness", ()), "effector": ("effector_harness", ("-DHARNESS_EFFECTOR",))}
 
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
@@ -70,40 +108,9 @@ _FIELDS_CACHE: Dict[Path, List[str]] = {}
 class HarnessError(RuntimeError):
     """The harness failed to build, crashed, timed out or printed something unexpected."""
 
-
-# --------------------------------------------------------------------------- #
-# subprocess helper
-# --------------------------------------------------------------------------- #
-def _run(cmd: Sequence[str], *, input_text: Optional[str] = None,
-         cwd: Optional[Path] = None, timeout: float = DEFAULT_TIMEOUT,
-         env: Optional[Dict[str, str]] = None) -> subprocess.CompletedProcess:
-    """Run ``cmd`` in its own process group; on timeout kill that group and raise."""
-    try:
-        proc = subprocess.Popen(
-            list(cmd),
-            stdin=subprocess.PIPE if input_text is not None else subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            cwd=None if cwd is None else str(cwd),
-            env=env,
-            text=True,
-            start_new_session=True,
-        )
-    except OSError as exc:
-        raise HarnessError(f"cannot run {cmd[0]!r}: {exc}") from exc
-    try:
-        out, err = proc.communicate(input_text, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            proc.kill()
-        out, err = proc.communicate()
-        raise HarnessError(
-            f"timeout after {timeout} s: {' '.join(map(str, cmd))}\n"
-            f"--- stdout (tail) ---\n{out[-2000:]}\n--- stderr (tail) ---\n{err[-4000:]}"
-        ) from None
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    def __init__(self, message: str, output: str = ""):
+        super().__init__(message if not output else f"{message}\n{output}")
+        self.output = output
 
 
 # --------------------------------------------------------------------------- #
@@ -173,75 +180,103 @@ def fields_from_header(header_path: Path) -> List[str]:
 # --------------------------------------------------------------------------- #
 # build
 # --------------------------------------------------------------------------- #
-def build_harness(scene_name: str, gen_dir: Path, out_dir: Path,
-                  sanitize: bool = False, *, timeout: float = DEFAULT_TIMEOUT) -> Path:
-    """Compile the host harness against ``gen_dir/<scene_name>.{h,c}``.
-
-    Runs ``make -B -C c_harness/host SCENE=<scene_name> GEN=<gen_dir>
-    OUT=<out_dir> [SAN=1]`` (always a full rebuild, so a regenerated scene is
-    never masked by a stale binary) and returns the path of the executable,
-    ``out_dir/harness_<scene_name>`` or ``out_dir/harness_<scene_name>_san``.
-    The field names parsed from the header are cross-checked against those
-    compiled into the harness and remembered for :func:`run_forward`.
-
-    Raises :class:`HarnessError` (with the compiler output in the message) if
-    the files are missing, the build fails (including any warning, since the
-    harness is compiled with ``-Werror``) or times out.
-    """
+def _sources(scene_name: str, gen_dir: Path) -> tuple:
     if not _IDENT.match(scene_name):
         raise HarnessError(f"scene name {scene_name!r} is not a C identifier")
     gen_dir = Path(gen_dir).resolve()
-    out_dir = Path(out_dir).resolve()
     header = gen_dir / f"{scene_name}.h"
     source = gen_dir / f"{scene_name}.c"
     for f in (header, source):
         if not f.is_file():
             raise HarnessError(f"missing generated file {f}")
-    fields = fields_from_header(header)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    exe = out_dir / f"harness_{scene_name}{'_san' if sanitize else ''}"
+    return header, source
 
-    env = dict(os.environ)
-    for var in ("CFLAGS", "LDFLAGS", "LDLIBS", "MAKEFLAGS", "MFLAGS"):
-        env.pop(var, None)
-    cmd = [
-        "make", "-B", "--no-print-directory", "-C", str(HARNESS_DIR),
-        "CC=/usr/bin/gcc" if Path("/usr/bin/gcc").exists() else "CC=gcc",
-        f"SCENE={scene_name}", f"GEN={gen_dir}", f"OUT={out_dir}",
-        f"SAN={1 if sanitize else 0}",
-    ]
-    res = _run(cmd, timeout=timeout, env=env)
-    if res.returncode != 0 or not exe.is_file():
-        raise HarnessError(
-            f"building the host harness for scene {scene_name!r} failed "
-            f"(exit {res.returncode}):\n$ {' '.join(cmd)}\n{res.stdout}{res.stderr}"
-        )
-    compiled = harness_fields(exe, timeout=timeout)
-    if compiled != fields:
-        raise HarnessError(
-            f"field names parsed from {header} {fields} differ from those compiled "
-            f"into {exe} {compiled}"
-        )
-    _FIELDS_CACHE[exe.resolve()] = fields
+
+def _compile(scene_name: str, header: Path, source: Path, main_c: Path, exe: Path, *,
+             sanitize: bool, defines: Sequence[str], timeout: float, what: str) -> str:
+    """gcc <flags> <defines> -DSCENE -DSCENE_UC -include <header> -o exe <main_c> <source> -lm."""
+    exe.parent.mkdir(parents=True, exist_ok=True)
+    exe.unlink(missing_ok=True)  # never run a stale binary after a failed build
+    t = TARGET
+    args = [*t.flags(sanitize), *defines, f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}",
+            "-include", str(header), "-o", str(exe), str(main_c), str(source), *t.ldflags, *t.ldlibs]
+    try:
+        log = compile_c(t, args, what, timeout=timeout, error=HarnessError)
+    except runner.Timeout as exc:
+        raise HarnessError(f"{what}: {exc}", exc.stdout + exc.stderr) from None
+    if not exe.is_file():
+        raise HarnessError(f"{what}: {exe} was not written", log)
+    return log
+
+
+def build_harness(scene_name: str, gen_dir: Path, out_dir: Path,
+                  sanitize: bool = False, *, kind: str = "actuator",
+                  timeout: float = DEFAULT_TIMEOUT) -> Path:
+    """Compile the host harness against ``gen_dir/<scene_name>.{h,c}``; return the executable.
+
+    One gcc call with the flags of :data:`TARGET` (always a full rebuild, so a regenerated
+    scene is never masked by a stale binary).  The executable is
+    ``out_dir/harness_<scene_name>`` (``kind="effector"``: ``effector_harness_<scene_name>``,
+    compiled with ``-DHARNESS_EFFECTOR``), with a ``_san`` suffix for the AddressSanitizer +
+    UBSan build.  For an actuator the field names parsed from the header are cross-checked
+    against those compiled into the harness and remembered for :func:`run_forward`.
+
+    Raises :class:`HarnessError` (with the compiler output in the message) if the files are
+    missing, the build fails (including any warning: ``-Werror``) or times out;
+    :class:`mpam_codegen.targets.runner.ToolMissing` without gcc.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, not {kind!r}")
+    header, source = _sources(scene_name, gen_dir)
+    fields = fields_from_header(header) if kind == "actuator" else None
+    prefix, defines = KINDS[kind]
+    exe = Path(out_dir).resolve() / f"{prefix}_{scene_name}{'_san' if sanitize else ''}"
+    _compile(scene_name, header, source, TARGET.harness_c, exe, sanitize=sanitize, defines=defines,
+             timeout=timeout, what=f"building the host {kind} harness for scene {scene_name!r}")
+    if kind == "actuator":
+        compiled = harness_fields(exe, timeout=timeout)
+        if compiled != fields:
+            raise HarnessError(
+                f"field names parsed from {header} {fields} differ from those compiled "
+                f"into {exe} {compiled}"
+            )
+        _FIELDS_CACHE[exe.resolve()] = fields
+    return exe
+
+
+def build_bench(scene_name: str, gen_dir: Path, out_dir: Path, *, timeout: float = 300.0) -> Path:
+    """Compile ``targets/host/bench.c`` against ``gen_dir/<scene_name>.{h,c}``: ``out_dir/bench_<name>``.
+
+    The flags of :data:`TARGET` (gcc -O2, the strict warnings) and :data:`BENCH_DEFINES`.
+    """
+    header, source = _sources(scene_name, gen_dir)
+    exe = Path(out_dir).resolve() / f"bench_{scene_name}"
+    _compile(scene_name, header, source, TARGET.folder / "bench.c", exe, sanitize=False,
+             defines=BENCH_DEFINES, timeout=timeout, what=f"building the host bench for scene {scene_name!r}")
     return exe
 
 
 # --------------------------------------------------------------------------- #
 # running
 # --------------------------------------------------------------------------- #
-def _harness_env() -> Dict[str, str]:
-    env = dict(os.environ)
-    # Sanitizer reports go to stderr; make any finding fatal and non-zero.
-    env.setdefault("ASAN_OPTIONS", "abort_on_error=0:halt_on_error=1:exitcode=86")
-    env.setdefault("UBSAN_OPTIONS", "print_stacktrace=1:halt_on_error=1:exitcode=87")
-    return env
+def run_lines(exe: Path, text: str, *, timeout: float = DEFAULT_TIMEOUT,
+              sanitizer: Optional[bool] = None) -> List[str]:
+    """Feed ``text`` to a harness executable; return its stdout lines.
 
-
-def _run_harness(exe: Path, text: str, timeout: float) -> List[str]:
+    Runs through :func:`mpam_codegen.targets.runner.run`; the sanitizer settings are set
+    for an executable whose name ends in ``_san`` (or when ``sanitizer`` says so).  A crash,
+    a non-zero exit, a timeout or anything on stderr raises :class:`HarnessError`.
+    """
     exe = Path(exe)
     if not exe.is_file():
         raise HarnessError(f"harness executable {exe} does not exist")
-    res = _run([str(exe)], input_text=text, timeout=timeout, env=_harness_env())
+    san = exe.name.endswith("_san") if sanitizer is None else sanitizer
+    try:
+        res = runner.run(TARGET.run_command(exe), input=text, timeout=timeout, sanitizer=san)
+    except runner.Timeout as exc:
+        raise HarnessError(
+            f"{exc}\n--- stdout (tail) ---\n{exc.stdout[-2000:]}\n--- stderr (tail) ---\n{exc.stderr[-4000:]}"
+        ) from None
     if res.returncode != 0:
         sig = ""
         if res.returncode < 0:
@@ -283,7 +318,7 @@ def _int(tok: str, line: str) -> int:
 
 def harness_fields(exe: Path, *, timeout: float = DEFAULT_TIMEOUT) -> List[str]:
     """Ask the harness for the field names compiled into it (``n`` command)."""
-    lines = _run_harness(exe, "n\n", timeout)
+    lines = run_lines(exe, "n\n", timeout=timeout)
     if len(lines) != 1 or lines[0].split()[:1] != ["n"]:
         raise HarnessError(f"unexpected reply to 'n': {lines!r}")
     return lines[0].split()[1:]
@@ -295,7 +330,7 @@ def harness_info(exe: Path, *, timeout: float = DEFAULT_TIMEOUT) -> dict:
     Returns a dict with ``real_bytes`` (4 or 8), ``has_inverse`` (bool),
     ``p_min``, ``p_max`` (floats) and ``fields`` (list of names).
     """
-    lines = _run_harness(exe, "t\nn\n", timeout)
+    lines = run_lines(exe, "t\nn\n", timeout=timeout)
     if len(lines) != 2:
         raise HarnessError(f"unexpected reply to 't', 'n': {lines!r}")
     t = lines[0].split()
@@ -332,7 +367,7 @@ def run_forward(exe: Path, pressures: Sequence[float], *,
     names = list(fields)
     if not values:
         return []
-    lines = _run_harness(exe, "".join(f"f {_fmt(p)}\n" for p in values), timeout)
+    lines = run_lines(exe, "".join(f"f {_fmt(p)}\n" for p in values), timeout=timeout)
     if len(lines) != len(values):
         raise HarnessError(f"{exe}: {len(values)} inputs but {len(lines)} output lines")
     rows: List[dict] = []
@@ -362,7 +397,7 @@ def run_inverse(exe: Path, dls: Sequence[float], *,
     values = [float(d) for d in dls]
     if not values:
         return []
-    lines = _run_harness(exe, "".join(f"i {_fmt(d)}\n" for d in values), timeout)
+    lines = run_lines(exe, "".join(f"i {_fmt(d)}\n" for d in values), timeout=timeout)
     if len(lines) != len(values):
         raise HarnessError(f"{exe}: {len(values)} inputs but {len(lines)} output lines")
     rows: List[dict] = []

@@ -2,7 +2,7 @@
  * Host timing bench for one generated scene: nanoseconds per <name>_forward call
  * (value + Jacobian, the whole wrapper included).
  *
- * Build (this is what c_harness/host/bench.mk does):
+ * Build (what mpam_codegen.targets.host.build_bench runs):
  *
  *   gcc -std=c99 -Wall -Wextra -Wpedantic -Wdouble-promotion -Werror -O2 \
  *       -D_POSIX_C_SOURCE=199309L -DSCENE=<name> -DSCENE_UC=<NAME> \
