@@ -11,7 +11,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import traceback
 from pathlib import Path
@@ -25,6 +24,7 @@ from mpam_codegen.physics.effector import EffectorModel
 from mpam_codegen.physics.reference import ReferenceError as MpmathReferenceError
 from mpam_codegen.targets.avr import AvrError
 from mpam_codegen.targets.host import HarnessError
+from mpam_codegen.targets.runner import Timeout, ToolMissing
 from mpam_codegen.check.effector import EffectorHarnessError
 from mpam_codegen.reports.plots import plot_scene
 from mpam_codegen.reports.model_doc import write_model_md
@@ -33,8 +33,8 @@ from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 
 #: errors a command raises for a reason the user can act on: printed as their message
-KNOWN_ERRORS = (SceneError, HarnessError, AvrError, EffectorHarnessError, MpmathReferenceError,
-                subprocess.CalledProcessError, subprocess.TimeoutExpired, ValueError)
+KNOWN_ERRORS = (SceneError, HarnessError, AvrError, EffectorHarnessError, MpmathReferenceError, ToolMissing, Timeout,
+                ValueError)
 
 
 def _in_range(sc, pressures, extrapolate: bool) -> list[bool]:
@@ -240,11 +240,7 @@ def run(func, *args) -> int:
     except KNOWN_ERRORS as exc:
         if _debug():
             traceback.print_exc()
-        if isinstance(exc, subprocess.CalledProcessError):
-            _say(f"{' '.join(map(str, exc.cmd)) if isinstance(exc.cmd, (list, tuple)) else exc.cmd}: "
-                 f"exited with status {exc.returncode}")
-        else:
-            _say(str(exc) or type(exc).__name__)
+        _say(str(exc) or type(exc).__name__)
         return 2
     except OSError as exc:
         if _debug():

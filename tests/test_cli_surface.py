@@ -262,13 +262,13 @@ def test_usage_errors_stay_argparse():
 def test_missing_host_toolchain(tmp_path):
     r = cli("build", "--quiet", "--scene", "mpam60", "--out", tmp_path / "gen",
             env=_env(PATH="/nonexistent", MPAM_CODEGEN_CACHE="off"))
-    one_error(r, "cannot run 'make'")
+    one_error(r, "gcc not found (not on PATH); Debian: apt-get install gcc")
     assert list((tmp_path / "gen").iterdir()) == []
 
 
 def test_missing_avr_toolchain(tmp_path):
     r = cli("avr", "--scene", "mpam60", "--out", tmp_path / "avr.md", env=_env(PATH="/nonexistent"))
-    one_error(r, "AVR toolchain missing")
+    one_error(r, "not found (not on PATH); Debian: apt-get install gcc-avr avr-libc simavr")
 
 
 def test_internal_error_is_one_line_and_traceback_on_request():

@@ -286,7 +286,7 @@ def test_one_status_table():
 
 # --------------------------------------------------------------------------- one runner
 #: modules still running a program themselves (owned elsewhere; see docs/targets.md)
-RUNNER_EXCEPTIONS = {"mpam_codegen/pipeline/actuator.py"}
+RUNNER_EXCEPTIONS: set[str] = set()
 
 
 def test_subprocesses_go_through_the_runner():

@@ -20,13 +20,13 @@ import numpy as np
 from mpam_codegen.version import __version__
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write
 from mpam_codegen.pipeline.files import write_files, write_pair
+from mpam_codegen.targets import runner
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import FIELDS, Scene, SceneError, load
 from mpam_codegen.tiers import Tier, make_tier
 from mpam_codegen.check import cost as cost_model
 from mpam_codegen.check.accuracy import measure_forward
-from mpam_codegen.targets.avr import cost as avr_cost
-import subprocess
+from mpam_codegen import targets
 import hashlib
 import casadi
 import sympy
@@ -99,10 +99,11 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
             log(f"[{scene.name}] auto: {tier.name}: max error {c.err:.2g} > max_error {budget:g}")
             continue
         try:
-            if scene.target.real == "float":
-                est = cost_model.estimate_forward(scene, model, tier, avr_cost.CYCLES)
+            tgt = targets.of(scene)
+            if tgt.cost_unit == "cycles":
+                est = cost_model.estimate_forward(scene, model, tier, tgt.cost)
                 c.cost = est.worst
-                c.short = f"estimated {_round_estimate(est.worst)} AVR cycles"
+                c.short = f"estimated {_round_estimate(est.worst)} {tgt.label} cycles"
                 c.txt = c.short + " worst case"
             else:
                 c.cost = cost_model.host_cost(tier)
@@ -129,7 +130,7 @@ def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict
                          f"(tried {', '.join(_candidates(scene, model))})")
     rows.sort(key=lambda c: (c.cost, c.name))
     best = rows[0]
-    how = " (static cost model; measured figures: docs/avr.md)" if scene.target.real == "float" else ""
+    how = " (static cost model; measured figures: docs/avr.md)" if targets.of(scene).cost_unit == "cycles" else ""
     others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows[1:])
     choice = (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} <= max_error "
               f"{budget:g}" + (f"; also met the budget: {others}" if others else ""))
@@ -138,15 +139,12 @@ def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict
 
 def _tool_versions() -> str:
     """The host compiler's version: the only tool a build runs (the AVR tools are not used by build)."""
-    out = []
-    for cmd in (["gcc", "--version"],):
-        try:
-            r = subprocess.run(cmd, capture_output=True, text=True, timeout=20)
-            text = (r.stdout or r.stderr).strip()
-            out.append(text.splitlines()[0] if text else "")
-        except (OSError, subprocess.TimeoutExpired):
-            out.append("missing")
-    return "|".join(out)
+    try:
+        r = runner.run(["gcc", "--version"], timeout=20)
+    except (runner.ToolMissing, runner.Timeout):
+        return "missing"
+    text = (r.stdout or r.stderr).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def build_key(scene: Scene) -> str:

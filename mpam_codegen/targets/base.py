@@ -64,6 +64,11 @@ class Target:
     packages: str = ""
     #: per-operation cost table (cycles or ns per operation); filled by the target's cost model
     cost: Optional[Mapping[str, float]] = field(default=None, compare=False)
+    #: what :attr:`cost` counts: "cycles" (a worst-case cycle model of this MCU, used by ``auto``)
+    #: or "weights" (relative flop weights: an ordering, not a time)
+    cost_unit: str = "weights"
+    #: how reports and headers name the machine ("AVR", "host")
+    label: str = ""
 
     @property
     def harness_c(self) -> Path:

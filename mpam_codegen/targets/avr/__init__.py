@@ -34,6 +34,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from mpam_codegen.targets import runner
+from mpam_codegen.targets.avr import cost as avr_cost
 from mpam_codegen.targets.avr.uart import Layout, UartError, hex_to_float, parse, uart_lines
 from mpam_codegen.targets.base import Target, compile_c
 
@@ -85,6 +86,9 @@ TARGET = Target(
     reals=("float",),
     tools=REQUIRED_TOOLS,
     packages=APT_PACKAGES,
+    cost=avr_cost.CYCLES,
+    cost_unit="cycles",
+    label="AVR",
 )
 
 KIND_FORWARD = 0

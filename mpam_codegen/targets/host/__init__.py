@@ -38,6 +38,7 @@ import numpy as np
 
 from mpam_codegen.spec import contract
 from mpam_codegen.targets import runner
+from mpam_codegen.targets.host import cost as host_cost
 from mpam_codegen.targets.base import Target, compile_c
 
 __all__ = [
@@ -71,7 +72,7 @@ DEFAULT_TIMEOUT = 60.0
 TARGET = Target(
     name="host",
     mcu=None,
-    cc="/usr/bin/gcc" if Path("/usr/bin/gcc").exists() else "gcc",
+    cc="gcc",
     cflags=("-O2", "-std=c99"),
     strict=("-Wall", "-Wextra", "-Wpedantic", "-Wdouble-promotion", "-Werror"),
     sanitize=("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"),
@@ -83,6 +84,9 @@ TARGET = Target(
     reals=("float", "double"),
     tools=("gcc",),
     packages="gcc",
+    cost=host_cost.WEIGHTS,
+    cost_unit="weights",
+    label="host",
 )
 
 #: Extra define of the bench (``clock_gettime`` and ``CLOCK_MONOTONIC`` under ``-std=c99``).
