@@ -17,6 +17,8 @@ from mpam_codegen.reports.model_doc import write_model_md
 from mpam_codegen.pipeline.build import build_scenes
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
+from mpam_codegen.calibrate import fit as fit_mod
+from mpam_codegen.reports.fit_plot import plot_fit
 
 
 def _scene_and_model(spec: str):
@@ -93,6 +95,20 @@ def cmd_avr(args) -> int:
     return 0
 
 
+def cmd_fit(args) -> int:
+    """Calibrate a scene to measurements (docs/fit.md): FITTED.toml, the report on stdout, warnings on stderr."""
+    res = fit_mod.run(args.scene, args.data, args.free, args.out, args.pressure_unit, args.length_unit,
+                      args.angle_unit, args.name)
+    sys.stdout.write(fit_mod.report(res))
+    print(f"wrote {args.out}")
+    for w in res.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.plot:
+        for path in plot_fit(res, Path(args.plot)):
+            print(path)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mpam_codegen", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -131,6 +147,19 @@ def main(argv: list[str] | None = None) -> int:
     bn.add_argument("--out", default="docs/bench.md")
     bn.add_argument("--quick", action="store_true", help="small grids and few repeats (a smoke test)")
     bn.set_defaults(func=cmd_bench)
+
+    ft = sub.add_parser("fit", help="calibrate a scene to measured pressure against displacement; writes a "
+                                    "scene that builds (docs/fit.md)")
+    ft.add_argument("--scene", required=True, help="base scene file or shipped name")
+    ft.add_argument("--data", required=True, help="CSV: p_i, dl required; beta, direction (inflate/deflate), run")
+    ft.add_argument("--free", required=True, help="parameters to fit, comma-separated: k1,k2[,E,gap,r_i,r_b,alpha_deg,nu]")
+    ft.add_argument("--out", required=True, help="the fitted scene (TOML) to write")
+    ft.add_argument("--plot", metavar="DIR", help="also write DIR/<name>_fit.png (data, fitted curve, residuals)")
+    ft.add_argument("--pressure-unit", default="Pa", choices=("Pa", "kPa", "MPa", "bar", "psi"))
+    ft.add_argument("--length-unit", default="m", choices=("m", "mm", "um"))
+    ft.add_argument("--angle-unit", default="rad", choices=("rad", "deg"), help="of the beta column")
+    ft.add_argument("--name", help="C name of the fitted scene (default: the base scene's)")
+    ft.set_defaults(func=cmd_fit)
 
     args = ap.parse_args(argv)
     try:

@@ -1,0 +1,1 @@
+"""calibrate stage: scene parameters from measurements (``fit``, docs/fit.md)."""
