@@ -31,6 +31,7 @@ from mpam_codegen.reports.model_doc import write_model_md
 from mpam_codegen.pipeline.build import build_scenes
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
+from mpam_codegen.reports.effector_doc import write_section as write_effector_section
 from mpam_codegen.calibrate import fit as fit_mod
 from mpam_codegen.reports.fit_plot import plot_fit
 
@@ -147,8 +148,14 @@ def cmd_bench(args) -> int:
 def cmd_avr(args) -> int:
 
     specs = args.scene or scene_mod.shipped()
-    path = write_report(specs, Path(args.out), tiers=args.tier or None)
-    print(path)
+    scenes = [scene_mod.load(s) for s in specs]
+    actuators = [sc for sc in scenes if not isinstance(sc, scene_mod.EffectorScene)]
+    if actuators:
+        print(write_report(actuators, Path(args.out), tiers=args.tier or None))
+    for eff in scenes:
+        if isinstance(eff, scene_mod.EffectorScene) and eff.target.mcu == "atmega2560":
+            print(write_effector_section(eff, Path(args.gen), Path(args.effector_doc),
+                                         log=lambda s: print(s, file=sys.stderr, flush=True)))
     return 0
 
 
@@ -198,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--scene", action="append", help="scene (repeatable; default: every shipped float scene)")
     v.add_argument("--tier", action="append", help="tier (repeatable; default: every tier)")
     v.add_argument("--out", default="docs/avr.md")
+    v.add_argument("--effector-doc", default="docs/effector.md",
+                   help="page whose generated section gets the effector scenes' AVR figures")
+    v.add_argument("--gen", default="generated", help="folder of the emitted effector C measured (default: generated)")
     v.set_defaults(func=cmd_avr)
 
     bn = sub.add_parser("bench", help="speed against error for every tier and variant: host ns, AVR cycles, "

@@ -184,4 +184,5 @@ def measure_avr(eff, gen_dir: Path, work: Path, n: int = 5, n_inverse: int = 40,
     cyc_i = [r["cycles"] for r in run.inverse]
     return {"forward": stats([r["cycles"] for r in run.forward]),
             "inverse_reachable": stats(cyc_i[:n_inverse]), "inverse_unreachable": stats(cyc_i[n_inverse:]),
-            "flash_bytes": fp["flash_bytes"], "ram_bytes": fp["ram_bytes"], "stack_bytes": run.stack_below_call}
+            "flash_bytes": fp["flash_bytes"], "ram_bytes": fp["ram_bytes"], "stack_bytes": run.stack_below_call,
+            "n_forward": len(run.forward), "n_reachable": n_inverse, "n_unreachable": len(cyc_i) - n_inverse}

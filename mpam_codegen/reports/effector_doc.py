@@ -76,8 +76,7 @@ def write_section(spec, gen_dir: Path, doc_path: Path, log: Callable[[str], None
     log(f"[{eff.name}] effector on the atmega2560 in simavr ...")
     with tempfile.TemporaryDirectory(prefix="mpam_effdoc_") as tmp:
         r = ev.measure_avr(eff, Path(gen_dir), Path(tmp), n=n, n_inverse=n_inverse)
-    n_forward = r.get("n_forward", n ** 3)
     text = replace_section(doc_path.read_text(encoding="utf-8"),
-                           render(eff, r, n_forward, n_inverse, r.get("n_unreachable", 5)), doc_path)
+                           render(eff, r, r["n_forward"], r["n_reachable"], r["n_unreachable"]), doc_path)
     doc_path.write_text(text, encoding="utf-8")
     return doc_path

@@ -1,0 +1,40 @@
+"""docs/effector.md's AVR section is generated (issue 9): it must be what `python -m mpam_codegen avr` writes now.
+
+simavr's cycle counts are exact, so the section measured again from the committed generated/eff3.c
+must be identical to the committed text; a stale page fails here, like `build --check` for the C.
+"""
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+
+from mpam_codegen.check import effector as ev
+from mpam_codegen.reports import effector_doc
+from mpam_codegen.spec import load
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "effector.md"
+
+
+def test_effector_avr_section_is_current():
+    eff = load("eff3")
+    with tempfile.TemporaryDirectory() as tmp:
+        r = ev.measure_avr(eff, ROOT / "generated", Path(tmp), n=8, n_inverse=40)
+    want = effector_doc.render(eff, r, r["n_forward"], r["n_reachable"], r["n_unreachable"])
+    text = DOC.read_text(encoding="utf-8")
+    got = re.search(re.escape(effector_doc.BEGIN) + r".*?" + re.escape(effector_doc.END), text, re.S)
+    assert got is not None, f"{DOC}: the generated section's markers are missing"
+    assert got.group(0) == want, "docs/effector.md's AVR section is stale: run `python -m mpam_codegen avr`"
+    # the figures are measured ones, not placeholders
+    assert r["forward"]["max"] > r["forward"]["min"] > 1000 and r["n_forward"] > 100
+
+
+def test_replace_section_refuses_a_page_without_markers(tmp_path):
+    p = tmp_path / "x.md"
+    try:
+        effector_doc.replace_section("no markers here", "x", p)
+    except effector_doc.EffectorDocError as exc:
+        assert str(p) in str(exc)
+    else:
+        raise AssertionError("a page without markers was accepted")
