@@ -1,10 +1,10 @@
-"""The emitter: CasADi CodeGenerator output plus a thin wrapper, as C text.
+"""CasADi's CodeGenerator output, cleaned, and exact C literals.
 
-Input is a :class:`~mpam_codegen.tiers.Tier` (CasADi functions) and the numbers
-the wrapper needs; output is the text of ``<name>.h`` and ``<name>.c``.  The C
-templates live in ``templates/`` (kept apart from this logic, as acados does).
+The templates (``templates/*.j2``, rendered by :mod:`mpam_codegen.emit.render`)
+write every line of C the generator owns; CasADi's generated internals are the
+one block of C they insert as text, cleaned here.
 
-What the emitter does to CasADi's output, and why:
+What the cleanup does to CasADi's output, and why:
 
 * drops CasADi's public API around each function (``_work``, ``_n_in``,
   ``_sparsity_in``, ``_checkout``, ...): the wrapper knows the sizes at
@@ -18,13 +18,17 @@ What the emitter does to CasADi's output, and why:
   (``sqrt(x)`` -> ``(float)sqrtf(x)``: avr-libc's ``sqrtf`` is a macro for the
   double function) and double literals to float literals (``2.5e+00`` ->
   ``2.5e+00f``), so -Wdouble-promotion holds and no double arithmetic is left.
+
+CasADi's "How to prefix internal symbols" block is kept: its internals
+(``casadi_f0``, ``casadi_sq``, ...) are macros for ``CASADI_PREFIX(f0)``, ...,
+so a file that holds several blocks (the end-effector's) names each block's
+internals by defining ``CASADI_CODEGEN_PREFIX`` and ``CODEGEN_PREFIX`` before it
+(:func:`casadi_aliases` lists the macros to undefine after it).
 """
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from importlib import resources
-from string import Template
 
 import casadi as ca
 import numpy as np
@@ -36,10 +40,6 @@ MATH_FUNCS = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cos
 _API_SUFFIXES = ("checkout", "release", "incref", "decref", "n_in", "n_out", "default_in", "name_in",
                  "name_out", "sparsity_in", "sparsity_out", "work", "work_bytes", "alloc_mem", "init_mem",
                  "free_mem")
-
-
-def template(name: str) -> Template:
-    return Template(resources.files("mpam_codegen.emit").joinpath("templates", name).read_text(encoding="utf-8"))
 
 
 @dataclass
@@ -218,5 +218,9 @@ def c_literal(x: float, real: str) -> str:
     return s
 
 
-def render(name: str, values: dict) -> str:
-    return template(name).substitute(values)
+_ALIAS = re.compile(r"^#define\s+(casadi_\w+)\s+CASADI_PREFIX\(\w+\)\s*$", re.M)
+
+
+def casadi_aliases(code: str) -> tuple[str, ...]:
+    """The ``casadi_*`` macros cleaned CasADi code defines through ``CASADI_PREFIX`` (in order)."""
+    return tuple(_ALIAS.findall(code))

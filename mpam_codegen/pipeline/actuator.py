@@ -5,14 +5,13 @@ flows; each step is its own module.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
+import pickle
 import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,15 +28,8 @@ from mpam_codegen.check.accuracy import measure_forward
 import subprocess
 import hashlib
 import casadi
+import jinja2
 import sympy
-
-
-@dataclass
-class CachedTier:
-    """What a cached build remembers of its tier (name and the plain numbers of its info)."""
-
-    name: str
-    info: dict
 
 
 def avr_worst_cycles(scene: Scene, model: Model, gen_dir: Path, work: Path, n: int = 201) -> tuple[int, int]:
@@ -138,19 +130,19 @@ def _tool_versions() -> str:
 
 
 def build_key(scene: Scene) -> str:
-    """Everything a build's output depends on: the package's own files, the harnesses, the scene, the tools."""
-
+    """Everything a build's output depends on: the package's own files (templates and harnesses included),
+    the scene's content (not the path it was read from: the files name the scene by its name), the tools."""
 
     h = hashlib.sha256()
     root = Path(__file__).resolve().parents[1]  # the package, harness C and templates included
     files = [p for p in sorted(root.rglob("*")) if p.is_file() and "__pycache__" not in p.parts
-             and (p.suffix in (".py", ".in", ".toml", ".c", ".h", ".mk") or p.name == "Makefile")]
+             and (p.suffix in (".py", ".j2", ".toml", ".c", ".h", ".mk") or p.name == "Makefile")]
     for p in files:
         h.update(p.name.encode())
         h.update(p.read_bytes())
     h.update(repr(sorted(scene.to_dict().items())).encode())
-    h.update(scene.source.encode())
-    h.update(f"{casadi.__version__}|{np.__version__}|{sympy.__version__}|{_tool_versions()}".encode())
+    h.update(f"{casadi.__version__}|{np.__version__}|{sympy.__version__}|{jinja2.__version__}|"
+             f"{_tool_versions()}".encode())
     return h.hexdigest()[:32]
 
 
@@ -159,29 +151,52 @@ def _build_cache_dir() -> Path | None:
     return None if d in ("", "0", "off") else Path(d) / "build"
 
 
+_CACHE_FILE = "emitted.pickle"
+
+
+def _cache_store(cache: Path, key: str, em: Emitted) -> None:
+    """Keep what :func:`build_scene` returns (all but the scene and the model, which the caller has)."""
+    tmp = cache / f"{key}.{os.getpid()}.tmp"
+    try:
+        tmp.mkdir(parents=True, exist_ok=True)
+        with open(tmp / _CACHE_FILE, "wb") as f:
+            pickle.dump({"tier": em.tier, "header": em.header, "source": em.source, "errors": em.errors,
+                         "code": em.code}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, cache / key)
+    except (OSError, pickle.PicklingError):
+        shutil.rmtree(tmp, ignore_errors=True)  # an unwritable cache (or a concurrent writer) only costs time
+
+
+def _cache_load(hit: Path, scene: Scene) -> Emitted | None:
+    """The cached build of ``scene``, or None (missing, or written by a build of another layout)."""
+    try:
+        with open(hit / _CACHE_FILE, "rb") as f:
+            d = pickle.load(f)
+        return Emitted(scene, Model(scene), d["tier"], d["header"], d["source"], d["errors"], d["code"])
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError, KeyError, TypeError):
+        return None
+
+
 def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) -> Emitted:
     """Emit, compile on the host, measure against the reference, write the final files.
 
     A finished build is cached (``~/.cache/mpam_codegen/build``, or ``$MPAM_CODEGEN_CACHE``;
     ``off`` disables it) under :func:`build_key`: the package's sources, the scene and the
-    tools' versions, so a cached result is what the build would write again.
+    tools' versions, so a cached result is what the build would write again.  A hit returns
+    what the build returned: an :class:`Emitted` with a fresh :class:`Model` of the scene and
+    the pickled tier, errors and :class:`~mpam_codegen.emit.actuator.ActuatorCode` (the end-effector
+    emits its actuators from that data).
     """
 
     t0 = time.monotonic()
     cache = _build_cache_dir()
     key = build_key(scene) if (cache is not None and measure) else None
     if key is not None:
-        hit = cache / key
-        h, c = hit / f"{scene.name}.h", hit / f"{scene.name}.c"
-        if h.is_file() and c.is_file():
-            out_dir.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(h, out_dir / h.name)
-            shutil.copyfile(c, out_dir / c.name)
-            log(f"[{scene.name}] unchanged since the last build (cache {key[:12]}): wrote {out_dir / h.name}, "
-                f"{out_dir / c.name}")
-            meta = json.loads((hit / "meta.json").read_text()) if (hit / "meta.json").is_file() else {}
-            tier = CachedTier(meta.get("tier", "?"), meta.get("info", {}))
-            return Emitted(scene, None, tier, h.read_text(), c.read_text(), meta.get("errors"))  # type: ignore[arg-type]
+        em = _cache_load(cache / key, scene)
+        if em is not None:
+            paths = write(em, out_dir)
+            log(f"[{scene.name}] unchanged since the last build (cache {key[:12]}): wrote {paths[0]}, {paths[1]}")
+            return em
     log(f"[{scene.name}] model and tier ...")
     model = Model(scene)
     with tempfile.TemporaryDirectory(prefix="mpam_build_") as tmp:
@@ -209,14 +224,7 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
                 em = emit_scene(scene, model, tier, errors, n)
     write(em, out_dir)
     if key is not None:
-        try:
-            tmp = cache / f"{key}.{os.getpid()}.tmp"
-            write(em, tmp)
-            info = {k: v for k, v in em.tier.info.items() if isinstance(v, (int, float, str))}
-            (tmp / "meta.json").write_text(json.dumps({"tier": em.tier.name, "info": info, "errors": em.errors}))
-            os.replace(tmp, cache / key)
-        except OSError:
-            pass  # an unwritable cache only costs time
+        _cache_store(cache, key, em)
     log(f"[{scene.name}] wrote {out_dir / (scene.name + '.h')}, {out_dir / (scene.name + '.c')} "
         f"({time.monotonic() - t0:.1f} s)")
     return em

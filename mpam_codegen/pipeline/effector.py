@@ -73,4 +73,4 @@ def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = 
     return em
 
 
-__all__ = ["EffectorEmitted", "emit_effector", "build_effector", "write", "measure", "localize", "inline_actuator"]
+__all__ = ["EffectorEmitted", "emit_effector", "build_effector", "write", "measure"]

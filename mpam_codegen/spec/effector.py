@@ -6,7 +6,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-from mpam_codegen.spec.scene import C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt, _Validator
+from mpam_codegen.spec.scene import (C_KEYWORDS, Actuator, Range, Scene, SceneError, Target, _ACTUATOR_KEYS, _fmt,
+                                     _Validator, name_clash)
 
 #: top-level keys of an effector scene
 _SECTIONS = {"name", "effector", "actuator", "actuators", "range", "outputs", "target"}
@@ -119,6 +120,8 @@ class _EffValidator(_Validator):
             raise self.fail(f"name = {_fmt(name)}", "must be a C identifier: lower case letter, then up to 27 of "
                                                     "a-z 0-9 _ (the actuators' code is named <name>_m0, ...), "
                                                     "not a C keyword")
+        if name_clash(name):
+            raise self.fail(f"name = {_fmt(name)}", name_clash(name))
         for sec in ("effector", "range"):
             if sec not in data:
                 raise self.fail(f"[{sec}]", "section is missing")

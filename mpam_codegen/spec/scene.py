@@ -27,6 +27,26 @@ C_KEYWORDS = frozenset(
     "union unsigned void volatile while".split()
 )
 
+#: Lower-case object-like macros of the C standard headers the harnesses include (errno.h, math.h,
+#: stdio.h): the harnesses paste the scene name into <name>_forward, ... through macros, where such a
+#: name expands first (glibc: errno is (*__errno_location ()); avr-libc: stdout is (__iob[1])).
+C_LIBRARY_MACROS = frozenset("errno math_errhandling stdin stdout stderr".split())
+
+
+def name_clash(name: str) -> str | None:
+    """Why ``name`` cannot name a scene (its C symbols would collide), or None."""
+    if name == "casadi" or name.startswith("casadi_"):
+        return ("is refused: casadi and casadi_* are CasADi's names for the internals of the generated code "
+                "(casadi_f0, casadi_s0, casadi_real, ...): name = \"casadi\" makes the stage function casadi_s0 "
+                "collide with CasADi's, and a casadi_* name may collide with any of them")
+    if name in C_LIBRARY_MACROS:
+        return (f"is refused: {name} is a macro of the C standard library, expanded where the build's "
+                "harnesses paste the name into <name>_forward, ...")
+    if name == "harness_common":
+        return ("is refused: the AVR harness includes its own harness_common.h (same file name, same include "
+                "guard HARNESS_COMMON_H) before <name>.h")
+    return None
+
 
 class SceneError(ValueError):
     """A scene file (or dictionary) that does not describe a meaningful model."""
@@ -176,6 +196,8 @@ class _Validator:
         name = data["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", name) or name in C_KEYWORDS:
             raise self.fail(f"name = {_fmt(name)}", "must be a C identifier: lower case letter, then up to 31 of a-z 0-9 _, not a C keyword")
+        if name_clash(name):
+            raise self.fail(f"name = {_fmt(name)}", name_clash(name))
         for sec in ("actuator", "range"):
             if sec not in data:
                 raise self.fail(f"[{sec}]", "section is missing")

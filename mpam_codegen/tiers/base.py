@@ -26,6 +26,14 @@ class Tier:
     def has_s1(self) -> bool:
         return self.s1 is not None or bool(self.s1_fits)
 
+    def describe(self) -> str:
+        """One sentence for the generated header's tier line: the name and how the contact stage is computed."""
+        return self.name
+
+    def label(self) -> str:
+        """A short form of :meth:`describe` (the effector header's list of actuators)."""
+        return self.name
+
 
 def _select(out: dict, fields) -> list:
     return [out[k] for k in fields]

@@ -10,11 +10,21 @@ from ..spec import Scene
 from .base import Tier, _select, _stage0_fun
 from .newton import Guess, branch_polynomial
 
+class GenericTier(Tier):
+    """The ``generic`` tier's data (see :func:`generic_tier`)."""
+
+    def describe(self) -> str:
+        if "tolerance" not in self.info:
+            return self.name
+        return (f"{self.name} (CasADi fast_newton on the 2-D system, residual tolerance {self.info['tolerance']}, "
+                f"step tolerance {self.info['tolerance_step']}, at most {self.info['max_iter']} steps)")
+
+
 def generic_tier(scene: Scene, model: Model) -> Tier:
     name, fields = scene.name, scene.outputs.fields
     s0 = _stage0_fun(model, name, fields)
     if not model.has_contact:
-        return Tier("generic", fields, s0, None, None, {})
+        return GenericTier("generic", fields, s0, None, None, {})
     a, c = model.act, model.const
     DE = (a.r_o**2 - a.r_i**2) * a.E
     # unknowns: u = (beta - beta_c) / (beta_lock - beta_c) and w = P_o / p_max, both O(1) on the
@@ -77,6 +87,6 @@ def generic_tier(scene: Scene, model: Model) -> Tier:
         u = ca.asin(dsb * cb_c - dcb * sb_c) / c.delta_beta
         det, Ni, _ = model.det_ni(u)
         inv1 = ca.Function(f"{name}_inv1", [dl], [Ni / det, u], ["dl"], ["p", "v"])
-    return Tier("generic", fields, s0, s1, inv1, {"max_iter": 50, "tolerance": tol, "tolerance_step": tol_step})
+    return GenericTier("generic", fields, s0, s1, inv1, {"max_iter": 50, "tolerance": tol, "tolerance_step": tol_step})
 
 

@@ -286,11 +286,27 @@ def choose_iterations(model: Model, bp: BranchPolynomial, real: str, p_max: floa
     raise RuntimeError("the safeguarded Newton iteration did not converge in 30 steps")
 
 
+class NewtonTier(Tier):
+    """The ``newton`` tier's data (see :func:`newton_tier`); ``name`` is ``newton:N`` for a fixed N."""
+
+    def describe(self) -> str:
+        if "guess" not in self.info:  # no contact stage
+            return self.name
+        it, g = self.info["iterations"], self.info["guess"]
+        return (f"{self.name} (first guess: degree-{g.degree} rational in P, then {it} safeguarded Newton "
+                f"step{'' if it == 1 else 's'} on the degree-{self.info['degree']} residual in v)")
+
+    def label(self) -> str:
+        if self.name == "newton" and "iterations" in self.info:
+            return f"{self.name} ({self.info['iterations']} Newton steps)"
+        return self.name
+
+
 def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
     name, fields = scene.name, scene.outputs.fields
     s0 = _stage0_fun(model, name, fields)
     if not model.has_contact:
-        return Tier("newton", fields, s0, None, None, {"iterations": 0})
+        return NewtonTier("newton", fields, s0, None, None, {"iterations": 0})
     bp = branch_polynomial(model)
     guess, auto_iters, err = choose_guess(model, bp, scene.target.real, scene.range.p_max)
     info = {"convergence": err, "auto_iterations": auto_iters}
@@ -314,6 +330,6 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
         vv = (-2 * dcb / ((1 + cb) * (1 + cb_c)) / (t + bp.t_c)) / bp.tau
         pp = -_horner(bp.B, vv) / ((1 - vv) * _horner(bp.At, vv))
         inv1 = ca.Function(f"{name}_inv1", [dl], [pp, vv], ["dl"], ["p", "v"])
-    return Tier("newton", fields, s0, s1, inv1, info)
+    return NewtonTier("newton", fields, s0, s1, inv1, info)
 
 

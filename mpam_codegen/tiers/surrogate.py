@@ -186,10 +186,19 @@ def fit_scene(scene: Scene, model: Model, budget: float | None = None) -> list[P
     return fits
 
 
+class SurrogateTier(Tier):
+    """The ``surrogate`` tier's data: stage 0 and the inverse as CasADi functions, stage 1 as ``s1_fits``."""
+
+    def describe(self) -> str:
+        pieces = ", ".join(f"{f.field}{'+' + f.deriv if f.deriv else ''} {f.K} pieces x degree {f.n}"
+                           for f in self.s1_fits or [])
+        return f"{self.name} (contact stage: {pieces}; coefficients in program memory on the AVR)"
+
+
 def surrogate_tier(scene: Scene, model: Model) -> Tier:
     """Stage 0 closed form, stage 1 piecewise polynomials (this module), inverse explicit."""
     base = newton_tier(scene, model, iters=0) if model.has_contact else None
     s0 = _stage0_fun(model, scene.name, scene.outputs.fields)
     fits = fit_scene(scene, model)
     info = {"pieces": {f.field: (f.K, f.n) for f in fits}}
-    return Tier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)
+    return SurrogateTier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)
