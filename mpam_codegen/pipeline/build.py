@@ -5,7 +5,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from mpam_codegen.emit.actuator import Emitted, emit_scene, write  # noqa: F401
+from mpam_codegen.emit.actuator import Emitted, emit_scene, write  # noqa: F401  (re-exported)
 from mpam_codegen.pipeline import actuator
 from mpam_codegen.pipeline.effector import build_effector
 from mpam_codegen.pipeline.files import output_folder
