@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpam_codegen.spec import contract
 from mpam_codegen.check import accuracy
 
 from mpam_codegen.pipeline import build
@@ -73,8 +74,8 @@ def test_shipped_auto_choice_meets_target_on_avr(name, tmp_path):
     sc = scene.load(name)
     if sc.target.mcu != "atmega2560" or sc.target.tier != "auto":
         pytest.skip(f"{name} is not an ATmega2560 scene with tier = auto")
-    header = (REPO / "generated" / f"{name}.h").read_text()
-    tier = _chosen(header)
+    tier = contract.read_manifest(REPO / "generated", name)["tier"]
+    assert tier == _chosen((REPO / "generated" / f"{name}.h").read_text()), "the header states the manifest's tier"
     cycles, errs, elf = _avr_run(sc, REPO / "generated", tmp_path)
     target = DL_DDL_TARGET if set(sc.outputs.fields) <= {"dl", "ddl_dp"} else SIX_FIELDS_TARGET
     print(f"{name}: auto chose {tier}; AVR cycles min/median/max {cycles.min()}/{int(np.median(cycles))}/"

@@ -111,10 +111,16 @@ def require_toolchain():
     pytest.fail(msg, pytrace=False)
 
 
-def _write(d, name, h, c):
+#: what the build would record in each toy's manifest (the drivers read a build's facts from there)
+TOY_FACTS = {"fields": ["dl", "beta", "dr", "ddl_dp"], "inverse": True, "real": "float"}
+
+
+def _write(d, name, h, c, facts=TOY_FACTS):
     d.mkdir(parents=True, exist_ok=True)
     (d / f"{name}.h").write_text(h)
     (d / f"{name}.c").write_text(c)
+    (d / f"{name}.json").write_text(contract.manifest_text(
+        {"manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": name, **facts}))
     return d
 
 
@@ -279,7 +285,10 @@ def test_build_error_carries_compiler_output(tmp_path):
         va.build_firmware("toy", gen, tmp_path / "build", [1.0])
 
 
-def test_header_fields_parsed(tmp_path):
-    (tmp_path / "toy.h").write_text(TOY_H)
-    hdr = va.parse_scene_header(tmp_path / "toy.h")
-    assert hdr.fields == ("dl", "beta", "dr", "ddl_dp") and hdr.has_inverse
+def test_scene_facts_come_from_the_manifest(tmp_path):
+    _write(tmp_path, "toy", TOY_H, TOY_C)
+    hdr = va.scene_facts(tmp_path, "toy")
+    assert hdr.fields == ("dl", "beta", "dr", "ddl_dp") and hdr.has_inverse and hdr.real == "float"
+    (tmp_path / "toy.json").unlink()
+    with pytest.raises(contract.ManifestError, match="toy.json"):
+        va.scene_facts(tmp_path, "toy")

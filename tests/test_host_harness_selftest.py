@@ -188,9 +188,13 @@ int {name}_forward({R} p_i, {name}_state *out)
 """
 
 
-def _write(gen: Path, name: str, header: str, source: str) -> None:
+def _write(gen: Path, name: str, header: str, source: str, real: str, fields, inverse: bool) -> None:
+    """A toy pair and the manifest a build would write beside it (the driver reads the fields from there)."""
     (gen / f"{name}.h").write_text(header)
     (gen / f"{name}.c").write_text(source)
+    (gen / f"{name}.json").write_text(contract.manifest_text(
+        {"manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": name, "real": real,
+         "fields": list(fields), "inverse": inverse}))
 
 
 @pytest.fixture(scope="module")
@@ -198,14 +202,14 @@ def scenes(tmp_path_factory):
     gen = tmp_path_factory.mktemp("gen")
     out = tmp_path_factory.mktemp("build")
     _write(gen, "toy_d", _header("toy_d", "double", TOY_FIELDS, True),
-           _toy_source("toy_d", "double", True))
+           _toy_source("toy_d", "double", True), "double", TOY_FIELDS, True)
     _write(gen, "toy_f", _header("toy_f", "float", TOY_FIELDS, False),
-           _toy_source("toy_f", "float", False))
+           _toy_source("toy_f", "float", False), "float", TOY_FIELDS, False)
     _write(gen, "echo_d", _header("echo_d", "double", ECHO_FIELDS, True),
-           _echo_source("echo_d", "double"))
+           _echo_source("echo_d", "double"), "double", ECHO_FIELDS, True)
     _write(gen, "echo_f", _header("echo_f", "float", ECHO_FIELDS, True),
-           _echo_source("echo_f", "float"))
-    _write(gen, "bug", _header("bug", "double", BUG_FIELDS, False), _bug_source("bug"))
+           _echo_source("echo_f", "float"), "float", ECHO_FIELDS, True)
+    _write(gen, "bug", _header("bug", "double", BUG_FIELDS, False), _bug_source("bug"), "double", BUG_FIELDS, False)
     exes = {n: vh.build_harness(n, gen, out) for n in ("toy_d", "toy_f", "echo_d", "echo_f")}
     return gen, out, exes
 
@@ -264,21 +268,20 @@ def _same(a: float, b: float) -> bool:
 
 
 # ---------------------------------------------------------------- tests
-def test_fields_from_header(scenes, tmp_path):
-    gen, _, _ = scenes
-    assert vh.fields_from_header(gen / "toy_d.h") == TOY_FIELDS
-    assert vh.fields_from_header(gen / "echo_f.h") == ECHO_FIELDS
-    h = tmp_path / "odd.h"
-    h.write_text("/* x */\n#  define ODD_FIELDS(Y) Y(dl) /* c */ \\\n   Y( beta )Y(p_o)\n"
-                 "#define ODD_NFIELDS 3\n")
-    assert vh.fields_from_header(h) == ["dl", "beta", "p_o"]
-    h.write_text("#define ODD_FIELDS(X) X(dl) X(beta)\n#define ODD_NFIELDS 3\n")
-    with pytest.raises(vh.HarnessError, match="NFIELDS"):
-        vh.fields_from_header(h)
-    h.write_text("#define ODD_NFIELDS 3\n")
-    with pytest.raises(vh.HarnessError):
-        vh.fields_from_header(h)
-
+def test_fields_come_from_the_manifest(scenes, tmp_path):
+    """The driver takes a build's fields from its manifest and checks them against the harness's own."""
+    gen, out, exes = scenes
+    assert vh.harness_fields(exes["toy_d"]) == TOY_FIELDS
+    g2 = tmp_path / "gen"
+    g2.mkdir()
+    # a manifest that disagrees with the compiled header is caught
+    _write(g2, "toy_d", _header("toy_d", "double", TOY_FIELDS, True), _toy_source("toy_d", "double", True),
+           "double", ["dl", "beta"], True)
+    with pytest.raises(vh.HarnessError, match="differ"):
+        vh.build_harness("toy_d", g2, tmp_path / "out")
+    (g2 / "toy_d.json").unlink()
+    with pytest.raises(contract.ManifestError, match="toy_d.json"):
+        vh.build_harness("toy_d", g2, tmp_path / "out")
 
 def test_info(scenes):
     _, _, exes = scenes
@@ -398,7 +401,7 @@ def test_compile_error_is_reported(tmp_path):
     # a float scene promoting to double: a -Wdouble-promotion warning, an error under -Werror
     src = _toy_source("warn", "float", True).replace(
         "    eval(p_i, out);", "    eval(p_i, out);\n    { double d = p_i * 2.0; (void)d; }")
-    _write(gen, "warn", _header("warn", "float", TOY_FIELDS, True), src)
+    _write(gen, "warn", _header("warn", "float", TOY_FIELDS, True), src, "float", TOY_FIELDS, True)
     with pytest.raises(vh.HarnessError) as ei:
         vh.build_harness("warn", gen, tmp_path / "out")
     assert "double-promotion" in str(ei.value)

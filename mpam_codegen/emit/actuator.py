@@ -19,7 +19,7 @@ import numpy as np
 from mpam_codegen.emit import casadi_c as emit
 from mpam_codegen.emit.render import render
 from mpam_codegen.physics.model import Model, round_up
-from mpam_codegen.spec import Scene, SceneError
+from mpam_codegen.spec import Scene, SceneError, contract
 from mpam_codegen.tiers import Tier, make_tier
 from mpam_codegen.tiers.surrogate import PiecewiseFit
 from mpam_codegen.version import __version__
@@ -113,6 +113,9 @@ class Emitted:
     source: str
     errors: dict[str, float] | None = None
     code: ActuatorCode | None = None  # the data header and source were rendered from
+
+    def manifest(self) -> dict:
+        return manifest(self)
 
 
 def _lit(x: float, real: str) -> str:
@@ -253,9 +256,39 @@ def render_actuator(code: ActuatorCode, static: bool = False, casadi_prefix: str
     return render("actuator.h.j2", **ctx), render("actuator.c.j2", **ctx)
 
 
-def write(em: Emitted, out_dir: Path) -> list[Path]:
+def _value(lit: str | None) -> float | None:
+    """The number an exact C literal of :func:`casadi_c.c_literal` stands for."""
+    return None if lit is None else float(lit[:-1] if lit.endswith("f") else lit)
+
+
+def manifest(em: Emitted) -> dict:
+    """The build's facts as plain data (``<name>.json``; :func:`mpam_codegen.spec.contract.read_manifest`)."""
+    a, sc = em.code, em.scene
+    return {
+        "manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": a.name,
+        "generator": f"mpam_codegen {a.version}", "scene": sc.to_dict(),
+        "real": a.real, "mcu": sc.target.mcu, "fields": list(a.fields), "inverse": a.inverse,
+        "p_min": _value(a.p_min_lit), "p_max": _value(a.p_max_lit), "p_c": _value(a.pc_lit),
+        "dl_min": _value(a.dl_min_lit), "dl_max": _value(a.dl_max_lit),
+        "status": dict(contract.STATUS),
+        "tier": em.tier.name, "tier_description": a.tier_txt, "choice": a.choice_txt,
+        "errors": {k: float(v) for k, v in a.errors} if a.errors else None,
+        "error_grid": a.grid_txt,
+    }
+
+
+def files(em) -> list[tuple[str, str]]:
+    """What a build writes for one scene (actuator or effector): ``<name>.h``, ``<name>.c``, ``<name>.json``."""
+    name = em.scene.name
+    return [(f"{name}.h", em.header), (f"{name}.c", em.source),
+            (contract.manifest_file("", name).name, contract.manifest_text(em.manifest()))]
+
+
+def write(em, out_dir: Path) -> list[Path]:
+    """Write :func:`files` into a scratch folder (the pipeline writes its results atomically instead)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"{em.scene.name}.h", out_dir / f"{em.scene.name}.c"]
-    for p, text in zip(paths, (em.header, em.source)):
-        p.write_text(text, encoding="utf-8")
+    paths = []
+    for fname, text in files(em):
+        (out_dir / fname).write_text(text, encoding="utf-8")
+        paths.append(out_dir / fname)
     return paths

@@ -32,8 +32,10 @@ import casadi as ca
 
 from mpam_codegen.emit import casadi_c as emit
 from mpam_codegen.emit.actuator import _fmt_err, render_actuator
+from mpam_codegen.emit.actuator import write as write_actuator_style
 from mpam_codegen.emit.render import render
 from mpam_codegen.physics import effector as ef
+from mpam_codegen.spec import contract
 from mpam_codegen.version import __version__
 
 GN_DAMP = ef.GN_DAMP
@@ -47,6 +49,9 @@ class EffectorEmitted:
     source: str
     errors: dict | None = None
     actuators: list | None = None  # the single-actuator Emitted objects
+
+    def manifest(self) -> dict:
+        return manifest(self)
 
 
 def casadi_prefix(owner: str) -> str:
@@ -146,9 +151,24 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
     return EffectorEmitted(eff, m, render("effector.h.j2", e=e), render("effector.c.j2", e=e), errors, act_ems)
 
 
+def manifest(em: EffectorEmitted) -> dict:
+    """The effector build's facts as plain data (``<name>.json``), its actuators' manifests inside."""
+    eff, m = em.scene, em.model
+    e = em.errors or {}
+    return {
+        "manifest": contract.MANIFEST_VERSION, "kind": "effector", "name": eff.name,
+        "generator": f"mpam_codegen {__version__}", "scene": eff.to_dict(),
+        "real": eff.target.real, "mcu": eff.target.mcu,
+        "fields": ["x", "y", "z"], "jacobian": eff.outputs.jacobian, "inverse": eff.outputs.inverse,
+        "p_min": eff.range.p_min, "p_max": eff.range.p_max, "offset": eff.offset,
+        "dl_box": [[float(m.dl_lo[j]), float(m.dl_hi[j])] for j in range(3)],
+        "status": dict(contract.STATUS),
+        "errors": {k: float(_fmt_err(v)) for k, v in e.items() if k in ("x", "y", "z", "J", "dl", "inverse")} or None,
+        "actuators": [a.manifest() for a in em.actuators or ()],
+        "index": list(m.index),
+    }
+
+
 def write(em: EffectorEmitted, out_dir: Path) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"{em.scene.name}.h", out_dir / f"{em.scene.name}.c"]
-    for p, text in zip(paths, (em.header, em.source)):
-        p.write_text(text, encoding="utf-8")
-    return paths
+    """Write the scene's files into a scratch folder (the pipeline writes its results atomically instead)."""
+    return write_actuator_style(em, out_dir)

@@ -12,10 +12,12 @@ from functools import lru_cache
 
 from jinja2 import Environment, PackageLoader, StrictUndefined
 
+from mpam_codegen.spec import contract
+
 
 @lru_cache(maxsize=1)
 def environment() -> Environment:
-    return Environment(
+    env = Environment(
         loader=PackageLoader("mpam_codegen.emit", "templates"),
         undefined=StrictUndefined,
         keep_trailing_newline=True,
@@ -23,6 +25,8 @@ def environment() -> Environment:
         lstrip_blocks=True,
         autoescape=False,
     )
+    env.globals["status"] = contract.STATUS  # the one table of status codes (spec/contract.py)
+    return env
 
 
 def render(template: str, **context) -> str:

@@ -34,7 +34,7 @@ def build_scenes(specs, out_dir: Path, check: bool = False, verbose: bool = True
         res = [build_scene(sc, fresh, log=log) for sc in scenes]
         stale = []
         for sc in scenes:
-            for suffix in (".h", ".c"):
+            for suffix in (".h", ".c", ".json"):
                 a, b = fresh / f"{sc.name}{suffix}", out_dir / f"{sc.name}{suffix}"
                 if not b.exists() or a.read_bytes() != b.read_bytes():
                     stale.append(str(b))

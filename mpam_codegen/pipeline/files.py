@@ -1,6 +1,6 @@
 """Writing a build's files: atomically, a pair at a time.
 
-Every file of a pair (``<name>.h``, ``<name>.c``) is first written in full to a temporary in
+Every file of a build (``<name>.h``, ``<name>.c``, the manifest ``<name>.json``) is first written in full to a temporary in
 the output folder itself (``tempfile.mkstemp(dir=out)``, so the rename stays on one file
 system) and fsynced; only then are they renamed over the old ones (``os.replace``).  Should
 anything fail (a full disk, a read-only folder, a name taken by a folder, an interrupt), the
@@ -15,6 +15,8 @@ import secrets
 import tempfile
 from pathlib import Path
 from typing import Iterable
+
+from mpam_codegen.emit.actuator import files
 
 _TMP_PREFIX = ".mpam_codegen."
 
@@ -138,9 +140,9 @@ def write_files(out_dir: Path, files: Iterable[tuple[str, str]]) -> list[Path]:
 
 
 def write_pair(em, out_dir: Path) -> list[Path]:
-    """An emitted scene's ``<name>.h`` and ``<name>.c`` (actuator or effector), atomically."""
-    name = em.scene.name
-    return write_files(out_dir, [(f"{name}.h", em.header), (f"{name}.c", em.source)])
+    """An emitted scene's ``<name>.h``, ``<name>.c`` and its manifest ``<name>.json`` (actuator or effector),
+    atomically: all or none."""
+    return write_files(out_dir, files(em))
 
 
 __all__ = ["output_folder", "write_files", "write_pair"]

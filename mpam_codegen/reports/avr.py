@@ -39,6 +39,7 @@ from mpam_codegen.targets import avr as verify_avr
 from mpam_codegen.targets import runner
 from mpam_codegen.check.accuracy import pressure_grid
 from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import contract
 from mpam_codegen.spec import Scene, SceneError
 from mpam_codegen.tiers import TIER_NAMES, make_tier, parse_tier
 from mpam_codegen.pipeline import build
@@ -126,10 +127,6 @@ def _stats(values: Iterable[int]) -> dict | None:
     return {"min": v[0], "median": float(np.median(v)), "max": v[-1], "n": len(v)}
 
 
-def _header_real(gen_dir: Path, name: str, macro: str) -> float | None:
-    text = (gen_dir / f"{name}.h").read_text()
-    m = re.search(rf"^#define\s+{re.escape(name.upper())}_{macro}\s+([-+0-9.eE]+)f?\b", text, flags=re.M)
-    return float(m.group(1)) if m else None
 
 
 def _as_f32(x: float) -> float:
@@ -169,6 +166,7 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
     tier = make_tier(scene, model, tier_name)
     em = build.emit_scene(scene, model, tier)
     build.write(em, gen)
+    manifest = contract.read_manifest(gen, scene.name)
     name, fields = scene.name, tuple(scene.outputs.fields)
     c = model.const
     lo, hi = F32(scene.range.p_min), F32(scene.range.p_max)
@@ -193,8 +191,8 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
         inv_src = p[idx]
         dl_ref = reference_at(model, inv_src)["dl"]
         inv_round = [float(F32(x)) for x in dl_ref]
-        dl_min = _header_real(gen, name, "DL_MIN")
-        dl_max = _header_real(gen, name, "DL_MAX")
+        dl_min = manifest["dl_min"]
+        dl_max = manifest["dl_max"]
         if dl_min is not None and dl_max is not None:
             inv_bad = bad_inverse_inputs(dl_min, dl_max)
     fwd_inputs = list(p) + [x for _, x, _, _ in bad]
@@ -238,21 +236,20 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
             "cycles": _stats(r["cycles"] for r in inv_rows),
             "bad": [{"label": lab, "dl": x, "status": int(r["status"]), "p_i": float(r["p_i"])}
                     for (lab, x), r in zip(inv_bad, inv_bad_rows)],
-            "dl_min": _header_real(gen, name, "DL_MIN"),
-            "dl_max": _header_real(gen, name, "DL_MAX"),
+            "dl_min": manifest["dl_min"],
+            "dl_max": manifest["dl_max"],
         }
 
     cyc = [r["cycles"] for r in rows]
-    m_tier = re.search(r"^ \* Tier: (.*?)\.\n \* [A-Z]", (gen / f"{name}.c").read_text(), flags=re.M | re.S)
     return {
         "scene": name,
         "source": scene.source,
         "tier": tier.name,
         "tier_info": {k: v for k, v in tier.info.items() if isinstance(v, (int, float, str))},
-        "tier_text": re.sub(r"\s*\n \*\s*", " ", m_tier.group(1)) if m_tier else tier.name,
+        "tier_text": manifest["tier_description"],
         "fields": fields,
         "P_c": float(c.P_c),
-        "P_c_float": _header_real(gen, name, "P_C"),
+        "P_c_float": manifest["p_c"],
         "gen_dir": str(gen),
         "elf": str(elf),
         "pressures": [float(x) for x in p],

@@ -33,6 +33,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from mpam_codegen.spec import contract
 from mpam_codegen.targets import runner
 from mpam_codegen.targets.avr import cost as avr_cost
 from mpam_codegen.targets.avr.uart import Layout, UartError, hex_to_float, parse, uart_lines
@@ -47,7 +48,7 @@ __all__ = [
     "AvrRun",
     "Layout",
     "check_toolchain",
-    "parse_scene_header",
+    "scene_facts",
     "build_firmware",
     "run_firmware",
     "run_firmware_report",
@@ -170,38 +171,11 @@ class SceneHeader:
     has_jacobian: bool = False
 
 
-def _header_text(path: Path) -> str:
-    text = path.read_text()
-    text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)     # block comments
-    text = re.sub(r"//[^\n]*", " ", text)                    # line comments
-    return text.replace("\\\n", " ")                         # line continuations
-
-
-def _flag(text: str, macro: str) -> bool:
-    m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(macro)}[ \t]+\(?\s*(\d+)", text, flags=re.M)
-    return bool(m and int(m.group(1)))
-
-
-def parse_scene_header(header: Path | str, scene_name: Optional[str] = None) -> SceneHeader:
-    """Field names (from <NAME>_FIELDS(X)), <NAME>_HAS_INVERSE, <NAME>_HAS_JACOBIAN, the real type."""
-    header = Path(header)
-    name = scene_name or header.stem
-    up = name.upper()
-    text = _header_text(header)
-    m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(up)}_FIELDS[ \t]*\([ \t]*(\w+)[ \t]*\)(.*)$",
-                  text, flags=re.M)
-    if not m:
-        raise AvrError(f"{header}: no '#define {up}_FIELDS(X) ...' line")
-    param, body = m.group(1), m.group(2)
-    fields = tuple(re.findall(rf"\b{re.escape(param)}\s*\(\s*(\w+)\s*\)", body))
-    if not fields:
-        raise AvrError(f"{header}: {up}_FIELDS lists no field")
-    m = re.search(rf"^[ \t]*#[ \t]*define[ \t]+{re.escape(up)}_NFIELDS[ \t]+\(?\s*(\d+)", text, flags=re.M)
-    if m and int(m.group(1)) != len(fields):
-        raise AvrError(f"{header}: {up}_NFIELDS = {m.group(1)} but {up}_FIELDS has {len(fields)}")
-    m = re.search(rf"typedef\s+([\w ]+?)\s+{re.escape(name)}_real\s*;", text)
-    return SceneHeader(name, fields, _flag(text, f"{up}_HAS_INVERSE"), m.group(1) if m else None,
-                       _flag(text, f"{up}_HAS_JACOBIAN"))
+def scene_facts(gen_dir: Path | str, scene_name: str) -> SceneHeader:
+    """Field names, inverse, Jacobian and real type of a built scene, from its manifest (never its header)."""
+    m = contract.read_manifest(gen_dir, scene_name)
+    return SceneHeader(scene_name, tuple(m["fields"]), bool(m.get("inverse")), m.get("real"),
+                       bool(m.get("jacobian", False)))
 
 
 def layouts(kind: str, hdr: SceneHeader) -> Tuple[Layout, Layout]:
@@ -259,7 +233,7 @@ def _check_scene(scene_name: str, gen_dir: Path) -> SceneHeader:
     for ext in (".h", ".c"):
         if not (gen_dir / f"{scene_name}{ext}").is_file():
             raise FileNotFoundError(f"{gen_dir / (scene_name + ext)} not found")
-    hdr = parse_scene_header(gen_dir / f"{scene_name}.h", scene_name)
+    hdr = scene_facts(gen_dir, scene_name)
     if hdr.real is not None and hdr.real.strip() not in TARGET.reals:
         raise AvrError(f"scene {scene_name}: {scene_name}_real is {hdr.real!r}; "
                        f"only {' or '.join(TARGET.reals)} scenes are built for {TARGET.name} "

@@ -54,7 +54,6 @@ __all__ = [
     "build_harness",
     "build_bench",
     "run_lines",
-    "fields_from_header",
     "harness_fields",
     "harness_info",
     "run_forward",
@@ -118,70 +117,6 @@ class HarnessError(RuntimeError):
 
 
 # --------------------------------------------------------------------------- #
-# header parsing
-# --------------------------------------------------------------------------- #
-def _strip_comments(text: str) -> str:
-    text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
-    return re.sub(r"//[^\n]*", " ", text)
-
-
-def fields_from_header(header_path: Path) -> List[str]:
-    """Return the field names of a generated header, in ``<NAME>_FIELDS(X)`` order.
-
-    Reads the ``#define <NAME>_FIELDS(X) X(dl) X(beta) ...`` line (line
-    continuations and comments are handled). ``<NAME>`` is the upper-cased file
-    stem; if no such define exists but exactly one ``*_FIELDS(X)`` define does,
-    that one is used. If ``<NAME>_NFIELDS`` is defined it must match the count.
-    Raises :class:`HarnessError` if the define is missing or malformed.
-    """
-    header_path = Path(header_path)
-    try:
-        raw = header_path.read_text()
-    except OSError as exc:
-        raise HarnessError(f"cannot read header {header_path}: {exc}") from exc
-    text = _strip_comments(raw.replace("\\\r\n", " ").replace("\\\n", " "))
-    defines = {}
-    for m in re.finditer(
-        r"^[ \t]*#[ \t]*define[ \t]+([A-Za-z_]\w*)_FIELDS\(\s*([A-Za-z_]\w*)\s*\)(.*)$",
-        text, flags=re.M,
-    ):
-        defines[m.group(1)] = (m.group(2), m.group(3))
-    name_uc = header_path.stem.upper()
-    if name_uc in defines:
-        prefix = name_uc
-    elif len(defines) == 1:
-        prefix = next(iter(defines))
-    else:
-        raise HarnessError(
-            f"{header_path}: no unique '#define {name_uc}_FIELDS(X)' line "
-            f"(found: {sorted(defines) or 'none'})"
-        )
-    param, body = defines[prefix]
-    body = body.strip()
-    item = re.compile(r"\s*" + re.escape(param) + r"\s*\(\s*([A-Za-z_]\w*)\s*\)\s*")
-    fields: List[str] = []
-    pos = 0
-    while pos < len(body):
-        m = item.match(body, pos)
-        if m is None:
-            raise HarnessError(
-                f"{header_path}: cannot parse {prefix}_FIELDS body at {body[pos:]!r}"
-            )
-        fields.append(m.group(1))
-        pos = m.end()
-    if len(set(fields)) != len(fields):
-        raise HarnessError(f"{header_path}: duplicate field in {prefix}_FIELDS: {fields}")
-    m = re.search(r"^[ \t]*#[ \t]*define[ \t]+" + re.escape(prefix) + r"_NFIELDS[ \t]+\(?\s*(\d+)",
-                  text, flags=re.M)
-    if m is not None and int(m.group(1)) != len(fields):
-        raise HarnessError(
-            f"{header_path}: {prefix}_NFIELDS = {m.group(1)} but {prefix}_FIELDS has "
-            f"{len(fields)} fields {fields}"
-        )
-    return fields
-
-
-# --------------------------------------------------------------------------- #
 # build
 # --------------------------------------------------------------------------- #
 def _sources(scene_name: str, gen_dir: Path) -> tuple:
@@ -222,7 +157,7 @@ def build_harness(scene_name: str, gen_dir: Path, out_dir: Path,
     scene is never masked by a stale binary).  The executable is
     ``out_dir/harness_<scene_name>`` (``kind="effector"``: ``effector_harness_<scene_name>``,
     compiled with ``-DHARNESS_EFFECTOR``), with a ``_san`` suffix for the AddressSanitizer +
-    UBSan build.  For an actuator the field names parsed from the header are cross-checked
+    UBSan build.  For an actuator the field names of the build's manifest are cross-checked
     against those compiled into the harness and remembered for :func:`run_forward`.
 
     Raises :class:`HarnessError` (with the compiler output in the message) if the files are
@@ -232,7 +167,7 @@ def build_harness(scene_name: str, gen_dir: Path, out_dir: Path,
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, not {kind!r}")
     header, source = _sources(scene_name, gen_dir)
-    fields = fields_from_header(header) if kind == "actuator" else None
+    fields = list(contract.read_manifest(gen_dir, scene_name)["fields"]) if kind == "actuator" else None
     prefix, defines = KINDS[kind]
     exe = Path(out_dir).resolve() / f"{prefix}_{scene_name}{'_san' if sanitize else ''}"
     _compile(scene_name, header, source, TARGET.harness_c, exe, sanitize=sanitize, defines=defines,
@@ -241,7 +176,7 @@ def build_harness(scene_name: str, gen_dir: Path, out_dir: Path,
         compiled = harness_fields(exe, timeout=timeout)
         if compiled != fields:
             raise HarnessError(
-                f"field names parsed from {header} {fields} differ from those compiled "
+                f"field names of the manifest {contract.manifest_file(gen_dir, scene_name)} {fields} differ from those compiled "
                 f"into {exe} {compiled}"
             )
         _FIELDS_CACHE[exe.resolve()] = fields
