@@ -29,6 +29,7 @@ from mpam_codegen.check.effector import EffectorHarnessError
 from mpam_codegen.reports.plots import plot_scene
 from mpam_codegen.reports.model_doc import write_model_md
 from mpam_codegen.pipeline.build import build_scenes
+from mpam_codegen.pipeline.library import build_library
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 from mpam_codegen.reports.effector_doc import write_section as write_effector_section
@@ -135,8 +136,12 @@ def cmd_docs(args) -> int:
 
 def cmd_build(args) -> int:
 
+    if args.arduino is not None:  # one scene as an Arduino/PlatformIO/CMake library (pipeline/library.py)
+        build_library(args.scene, Path(args.arduino), out_dir=Path(args.out) if args.out else None,
+                      check=args.check, verbose=not args.quiet)
+        return 0
     specs = args.scene or scene_mod.shipped()
-    build_scenes(specs, Path(args.out), check=args.check, verbose=not args.quiet)
+    build_scenes(specs, Path(args.out or "generated"), check=args.check, verbose=not args.quiet)
     return 0
 
 
@@ -179,7 +184,9 @@ def main(argv: list[str] | None = None) -> int:
 
     b = sub.add_parser("build", help="emit C for scenes into generated/")
     b.add_argument("--scene", action="append", help="scene file or shipped name (repeatable; default: every shipped scene)")
-    b.add_argument("--out", default="generated", help="output folder (default: generated)")
+    b.add_argument("--out", help="output folder (default: generated; with --arduino: none unless given)")
+    b.add_argument("--arduino", metavar="DIR", help="write the one --scene as the library folder DIR: Arduino "
+                   "(library.properties, examples/), PlatformIO (library.json) and CMake (CMakeLists.txt)")
     b.add_argument("--check", action="store_true", help="write nothing; fail if the output folder differs from a fresh build")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_build)

@@ -136,7 +136,7 @@ def _as_f32(x: float) -> float:
 
 def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, *,
             n_inverse: int = DEFAULT_INVERSE, model: Model | None = None,
-            extra_pressures: Sequence[float] = ()) -> dict:
+            extra_pressures: Sequence[float] = (), target=None) -> dict:
     """Build ``scene`` with tier ``tier_name`` for the ATmega2560, run it in simavr, measure.
 
     ``work_dir`` receives ``gen/`` (the emitted C) and ``avr/`` (objects, firmware).
@@ -154,7 +154,13 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
     ``stack_bytes`` (measured peak below the call), ``stack_static_forward_bytes`` /
     ``stack_static_inverse_bytes`` (-fstack-usage chains), ``footprint`` (all of
     :func:`verify_avr.model_footprint`); the raw rows and the reference for the tests.
+
+    ``target``: :data:`verify_avr.TARGET` (default, the flags above) or :data:`verify_avr.ARDUINO_FLAGS`
+    (``-std=gnu11 -Os -flto``, what Arduino builds a library with); with LTO the footprint is
+    that of the model in the linked image (:func:`verify_avr.linked_footprint`), which
+    ``linked_flash_bytes`` / ``linked_ram_bytes`` give for either target.
     """
+    target = target or verify_avr.TARGET
 
     why = measurable(scene)
     if why is not None:
@@ -198,9 +204,10 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
     fwd_inputs = list(p) + [x for _, x, _, _ in bad]
     inv_inputs = inv_round + [_as_f32(x) for _, x in inv_bad]
 
-    elf = verify_avr.build_firmware(name, gen, out, fwd_inputs, inv_inputs)
+    elf = verify_avr.build_firmware(name, gen, out, fwd_inputs, inv_inputs, target=target)
     run = verify_avr.run_firmware_report(elf)
-    fp = verify_avr.model_footprint(name, gen, out)
+    linked = verify_avr.linked_footprint(name, gen, out, elf)
+    fp = verify_avr.model_footprint(name, gen, out) if target is verify_avr.TARGET else linked
 
     rows = run.forward[: len(p)]
     bad_rows = run.forward[len(p):]
@@ -281,7 +288,40 @@ def measure(scene: Scene, tier_name: str, work_dir, n_grid: int = DEFAULT_GRID, 
         "stack_static_inverse_bytes": fp.get("stack_inverse_chain_bytes"),
         "stack_dynamic": fp["stack_dynamic"],
         "footprint": fp,
+        "flags": target.label,
+        "linked_flash_bytes": linked["flash_bytes"],
+        "linked_ram_bytes": linked["ram_bytes"],
     }
+
+
+def contract_violations(r: dict) -> list[str]:
+    """What in one :func:`measure` result breaks docs/contract.md on bad inputs (empty: it holds).
+
+    NaN, +-Inf, negative, subnormal and huge pressures: the documented status, finite outputs,
+    the clamped input's state exactly; the inverse of non-finite displacements NOT_FINITE and
+    P_MIN, of unreachable ones UNREACHABLE with a pressure in the range; every output finite.
+    """
+    bad = []
+    grid = r["forward"]
+    at = {"p_min": grid[0], "p_max": grid[-1]}
+    keys = list(r["fields"]) + ["stage"]
+    if not r["all_finite"]:
+        bad.append("a forward output is not finite")
+    for b in r["bad"]:
+        if b["status"] != b["want_status"]:
+            bad.append(f"forward({b['label']}): status {b['status']}, not {b['want_status']}")
+        if b["want_state"] and any(b[k] != at[b["want_state"]][k] for k in keys):
+            bad.append(f"forward({b['label']}): not the {b['want_state']} state")
+    inv = r["inverse"]
+    if inv:
+        lo, hi = float(F32(r["pressures"][0])), float(F32(r["pressures"][-1]))
+        for b in inv["bad"]:
+            if not (math.isfinite(b["p_i"]) and lo <= b["p_i"] <= hi):
+                bad.append(f"inverse({b['label']}): p_i = {b['p_i']} outside the range")
+            want = STATUS["NOT_FINITE"] if b["label"] in ("nan", "+inf", "-inf") else STATUS["UNREACHABLE"]
+            if b["status"] != want or (want == STATUS["NOT_FINITE"] and b["p_i"] != lo):
+                bad.append(f"inverse({b['label']}): status {b['status']}, p_i {b['p_i']}")
+    return bad
 
 
 # ----------------------------------------------------------------- report
@@ -370,7 +410,70 @@ def table_row(r: dict) -> str:
             f"| {_fmt_e(r['max_error'])} |")
 
 
-def render_report(results: Sequence[dict], versions: dict[str, str], n_grid: int = DEFAULT_GRID) -> str:
+ARDUINO_HEAD = ("| scene | tier | cycles median c99 / Arduino | cycles max c99 / Arduino "
+                "| inverse median c99 / Arduino | flash B (linked) c99 / Arduino | max norm. error c99 / Arduino "
+                "| contract under the Arduino flags |")
+ARDUINO_RULE = "|---|---|--:|--:|--:|--:|--:|---|"
+
+
+def arduino_row(r: dict, a: dict) -> str:
+    """One row of the Arduino-flags table: ``r`` measured with the default flags, ``a`` with the Arduino flags."""
+    def pair(x, y):
+        return f"{x} / {y}"
+    inv_r = r["inverse"]["cycles"] if r["inverse"] else None
+    inv_a = a["inverse"]["cycles"] if a["inverse"] else None
+    broken = contract_violations(a)
+    return (f"| {a['scene']} | {a['tier']} | {pair(_cyc(r['cycles'], 'median'), _cyc(a['cycles'], 'median'))} "
+            f"| {pair(_cyc(r['cycles'], 'max'), _cyc(a['cycles'], 'max'))} "
+            f"| {pair(_cyc(inv_r, 'median'), _cyc(inv_a, 'median'))} "
+            f"| {pair(_fmt_n(r['linked_flash_bytes']), _fmt_n(a['linked_flash_bytes']))} "
+            f"| {pair(_fmt_e(r['max_error']), _fmt_e(a['max_error']))} "
+            f"| {'holds' if not broken else 'BROKEN: ' + '; '.join(broken[:3])} |")
+
+
+def arduino_section(results: Sequence[dict], arduino: Sequence[dict]) -> list[str]:
+    """The report's section on the users' flags (``-std=gnu11 -Os -flto``), beside the default ones."""
+    base = {(r["scene"], r["tier"]): r for r in results}
+    a_flags = " ".join(verify_avr.ARDUINO_FLAGS.cflags[1:])
+    l_flags = " ".join(x for x in verify_avr.ARDUINO_FLAGS.ldflags[1:] if x not in verify_avr.ARDUINO_FLAGS.strict)
+    lines = [
+        "",
+        "## Under the Arduino flags",
+        "",
+        "What a user's build does with the same C: the Arduino IDE, arduino-cli and arduino-builder compile a "
+        "library's `.c` files with `-std=gnu11 -Os -flto` and function/data sections (Debian's arduino-core-avr "
+        "1.8.7 `platform.txt`, board `arduino:avr:mega`), and link with LTO and `--gc-sections`. Here the "
+        f"harness and the model are compiled with `{a_flags}` and linked with `{l_flags}`; inputs, reference, "
+        "cycle method and error are those above (`measure(..., target=ARDUINO_FLAGS)`). The c99 figures are "
+        "the table above's.",
+        "",
+        "Flash, both columns: the model's symbols in the linked image (avr-nm; a symbol counts if its name, "
+        "up to an LTO suffix such as `.lto_priv.0`, is one the model object defines), because an LTO object "
+        "holds no machine code. Measured so, the c99 build gives the model-object figure of the table above. "
+        "Contract: the bad inputs of the table above (NaN, ±Inf, negative, subnormal, 1e30 Pa, FLT_MAX) give "
+        "the documented statuses, finite outputs and the clamped state exactly; the inverse's non-finite and "
+        "unreachable displacements give NOT_FINITE / UNREACHABLE (`contract_violations`).",
+        "",
+        ARDUINO_HEAD,
+        ARDUINO_RULE,
+    ]
+    lines += [arduino_row(base[(a["scene"], a["tier"])], a) for a in arduino if (a["scene"], a["tier"]) in base]
+    lines += [
+        "",
+        "Normalized error per field under the Arduino flags:",
+        "",
+    ]
+    all_fields = [f for f in scene_mod.FIELDS if any(f in r["fields"] for r in arduino)]
+    lines.append("| scene | tier | " + " | ".join(all_fields) + " |")
+    lines.append("|---|---|" + "--:|" * len(all_fields))
+    for r in arduino:
+        lines.append(f"| {r['scene']} | {r['tier']} | "
+                     + " | ".join(_fmt_e(r["errors"].get(f)) for f in all_fields) + " |")
+    return lines
+
+
+def render_report(results: Sequence[dict], versions: dict[str, str], n_grid: int = DEFAULT_GRID,
+                  arduino: Sequence[dict] = ()) -> str:
     f_cpu = verify_avr.F_CPU
     lines = [
         "# The generated C on the ATmega2560",
@@ -470,6 +573,8 @@ def render_report(results: Sequence[dict], versions: dict[str, str], n_grid: int
     for r in results:
         lines.append(f"| {r['scene']} | {r['tier']} | "
                      + " | ".join(_fmt_e(r["errors"].get(f)) for f in all_fields) + " |")
+    if arduino:
+        lines += arduino_section(results, arduino)
     lines.append("")
     return "\n".join(lines)
 
@@ -517,8 +622,16 @@ def write_report(specs: Iterable, out_path, tiers: Sequence[str] | None = None, 
                             model=model)
                 results.append(r)
                 print(table_row(r), flush=True)
+        arduino = []
+        for sc in scenes:
+            model = Model(sc)
+            for t in tiers:
+                log(f"[{sc.name}] {t}: the same under the Arduino flags (-std=gnu11 -Os -flto) ...")
+                a = measure(sc, t, base / re.sub(r"[^A-Za-z0-9_.-]", "_", f"{sc.name}_{t}_arduino"), n_grid,
+                            model=model, target=verify_avr.ARDUINO_FLAGS)
+                arduino.append(a)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    text = render_report(results, versions, n_grid)
+    text = render_report(results, versions, n_grid, arduino)
     out.write_text(text, encoding="utf-8")
     return out

@@ -21,6 +21,7 @@ JSON manifest next to it (``harness_<scene>.json``).
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import hashlib
 import json
 import os
@@ -41,6 +42,7 @@ from mpam_codegen.targets.base import Target, compile_c
 
 __all__ = [
     "TARGET",
+    "ARDUINO_FLAGS",
     "AvrError",
     "AvrToolchainMissing",
     "AvrBuildError",
@@ -54,6 +56,7 @@ __all__ = [
     "run_firmware_report",
     "run_images",
     "model_footprint",
+    "linked_footprint",
     "uart_lines",
     "hex_to_float",
     "SIMAVR_MCU",
@@ -90,6 +93,20 @@ TARGET = Target(
     cost=avr_cost.CYCLES,
     cost_unit="cycles",
     label="AVR",
+)
+
+#: The same MCU under the flags the Arduino IDE, arduino-cli and arduino-builder compile a library's .c with
+#: (Debian's arduino-core-avr 1.8.7 platform.txt, board arduino:avr:mega): gnu11, -Os, sections, LTO; linked
+#: with LTO, --gc-sections and --relax.  ``build_firmware(..., target=ARDUINO_FLAGS)`` builds the harness and
+#: the model with them; :func:`linked_footprint` measures the model in the linked image (an LTO object holds
+#: no machine code).  Strict warnings at the link too: LTO compiles the code again there.
+ARDUINO_FLAGS = dataclasses.replace(
+    TARGET,
+    cflags=(f"-mmcu={SIMAVR_MCU}", "-Os", "-std=gnu11", "-ffunction-sections", "-fdata-sections", "-flto",
+            "-fno-fat-lto-objects", f"-DF_CPU={F_CPU}UL"),
+    ldflags=(f"-mmcu={SIMAVR_MCU}", "-Os", "-flto", "-fuse-linker-plugin", "-Wl,--gc-sections,--relax",
+             *TARGET.strict),
+    label="AVR, Arduino flags",
 )
 
 KIND_FORWARD = 0
@@ -220,9 +237,9 @@ def _write_inputs_h(path: Path, scene: str, kinds: Sequence[int], bits: Sequence
         path.write_text(text)
 
 
-def _cc(args: List[str], what: str) -> str:
+def _cc(args: List[str], what: str, target: Target = TARGET) -> str:
     try:
-        return compile_c(TARGET, args, what, timeout=300.0, error=AvrBuildError)
+        return compile_c(target, args, what, timeout=300.0, error=AvrBuildError)
     except runner.Timeout as exc:
         raise AvrBuildError(f"{what}: {exc}", exc.stdout + exc.stderr) from None
 
@@ -241,9 +258,9 @@ def _check_scene(scene_name: str, gen_dir: Path) -> SceneHeader:
     return hdr
 
 
-def _model_args(scene: str, gen_dir: Path, obj: Path) -> List[str]:
+def _model_args(scene: str, gen_dir: Path, obj: Path, target: Target = TARGET) -> List[str]:
     """avr-gcc <flags> -I<gen> -c <scene>.c -o <scene>_model.o (-fstack-usage: <scene>_model.su)."""
-    return [*TARGET.flags(), f"-I{gen_dir}", "-c", str(gen_dir / f"{scene}.c"), "-o", str(obj)]
+    return [*target.flags(), f"-I{gen_dir}", "-c", str(gen_dir / f"{scene}.c"), "-o", str(obj)]
 
 
 def _model_stamp(scene: str, gen_dir: Path, args: Sequence[str]) -> str:
@@ -255,18 +272,19 @@ def _model_stamp(scene: str, gen_dir: Path, args: Sequence[str]) -> str:
     return h.hexdigest()
 
 
-def _ensure_model_object(scene: str, gen_dir: Path, out_dir: Path) -> Tuple[Path, str]:
+def _ensure_model_object(scene: str, gen_dir: Path, out_dir: Path, target: Target = TARGET) -> Tuple[Path, str]:
     """Build (or reuse, if the sources and flags are the same) <scene>_model.o in out_dir."""
     obj = out_dir / f"{scene}_model.o"
     su = out_dir / f"{scene}_model.su"
     stamp = out_dir / f"{scene}_model.stamp"
-    args = _model_args(scene, gen_dir, obj)
+    args = _model_args(scene, gen_dir, obj, target)
     want = _model_stamp(scene, gen_dir, args)
-    if obj.is_file() and su.is_file() and stamp.is_file() and stamp.read_text() == want:
+    has_su = su.is_file() or "-fstack-usage" not in args
+    if obj.is_file() and has_su and stamp.is_file() and stamp.read_text() == want:
         return obj, f"{obj.name}: up to date"
     for p in (obj, su, stamp):
         p.unlink(missing_ok=True)
-    log = _cc(args, f"compiling {scene}.c for {SIMAVR_MCU}")
+    log = _cc(args, f"compiling {scene}.c for {SIMAVR_MCU}", target)
     stamp.write_text(want)
     return obj, log
 
@@ -277,7 +295,7 @@ def _manifest_path(elf: Path) -> Path:
 
 def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
                    inverse_inputs: Iterable = (), *, kind: str = "actuator",
-                   chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
+                   chunk_size: int = DEFAULT_CHUNK_SIZE, target: Target = TARGET) -> Path:
     """Write inputs.h and build the harness firmware; return the ELF path.
 
     ``kind="actuator"``: one float per input; ``kind="effector"``: three (a pressure triple
@@ -285,6 +303,7 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
     The firmware evaluates all forward inputs, then all inverse inputs.  More than
     ``chunk_size`` inputs give several images (the extra ones in ``out_dir/chunk_NNN/``),
     listed in the manifest next to the returned ELF; ``run_firmware`` runs them all.
+    ``target``: :data:`TARGET` (the flags of docs/avr.md) or :data:`ARDUINO_FLAGS` (the users').
     Raises AvrBuildError (with the compiler output), AvrToolchainMissing.
     """
     if kind not in KINDS:
@@ -307,7 +326,7 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
     if not kinds:
         raise ValueError("no inputs given")
 
-    _, model_log = _ensure_model_object(scene_name, gen_dir, out_dir)
+    _, model_log = _ensure_model_object(scene_name, gen_dir, out_dir, target)
     model_o = out_dir / f"{scene_name}_model.o"
 
     starts = list(range(0, len(kinds), int(chunk_size)))
@@ -331,9 +350,10 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
         for stale in (obj, elf):
             stale.unlink(missing_ok=True)
         what = f"building the AVR {kind} harness for {scene_name} (chunk {c + 1}/{len(starts)})"
-        log = _cc([*TARGET.flags(), *defines, f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}",
-                   f"-I{gen_dir}", "-include", str(inputs_h), "-c", str(TARGET.harness_c), "-o", str(obj)], what)
-        log += "\n" + _cc([*TARGET.ldflags, str(obj), str(model_o), "-o", str(elf), *TARGET.ldlibs], what)
+        log = _cc([*target.flags(), *defines, f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}",
+                   f"-I{gen_dir}", "-include", str(inputs_h), "-c", str(target.harness_c), "-o", str(obj)], what,
+                  target)
+        log += "\n" + _cc([*target.ldflags, str(obj), str(model_o), "-o", str(elf), *target.ldlibs], what, target)
         return log
 
     logs = [build_chunk(0)]
@@ -716,4 +736,50 @@ def model_footprint(scene_name: str, gen_dir, out_dir) -> dict:
         "stack_inverse_chain_bytes": _chain(inv, su, internal) if inv in su else None,
         "chain_external_callees": sorted(chain_externals(fwd) | (chain_externals(inv) if inv in su else set())),
         "indirect_calls": sorted(indirect),
+    }
+
+
+def linked_footprint(scene_name: str, gen_dir, out_dir, elf) -> dict:
+    """Flash and static RAM of the model inside a linked image (any flags, LTO included).
+
+    The model's symbols are those the model object built with :data:`TARGET`'s flags defines
+    (in ``out_dir/symbols``); in the image a symbol counts if its name, up to a suffix that
+    LTO or cloning adds (``.lto_priv.0``, ``.constprop.0``, ``.isra.0``), is one of them.
+    ``flash_bytes``: code and PROGMEM (``T``/``t``), plus initialised data (``D``/``d``, whose
+    initialisers are in flash); ``ram_bytes``: ``D``/``d`` and ``B``/``b``.  Code inlined into
+    another model function is counted there; bytes without a symbol (a literal pool) are not
+    counted: with :data:`TARGET`'s flags this gives :func:`model_footprint`'s figures for the
+    shipped scenes (tests/test_library.py, docs/avr.md).
+    """
+    gen_dir, out_dir = Path(gen_dir).resolve(), Path(out_dir).resolve()
+    (out_dir / "symbols").mkdir(parents=True, exist_ok=True)
+    obj, _ = _ensure_model_object(scene_name, gen_dir, out_dir / "symbols", TARGET)
+    own = {x["name"].split(".")[0] for x in _nm_symbols(obj) if x["type"] not in ("U", "a")
+           and x["kind"] != "SECTION" and x["size"] > 0}
+    flash = ram = 0
+    symbols = []
+    malloc = []
+    for line in _tool("avr-nm", "-S", "--defined-only", str(Path(elf).resolve())).splitlines():
+        parts = line.split()
+        if len(parts) != 4:
+            continue
+        _addr, size, typ, name = parts
+        if name in _MALLOC_NAMES:
+            malloc.append(name)
+        if name.split(".")[0] not in own:
+            continue
+        n = int(size, 16)
+        symbols.append({"name": name, "type": typ, "size": n})
+        if typ in "Tt":
+            flash += n
+        elif typ in "DdRr":
+            flash += n
+            ram += n
+        elif typ in "Bb":
+            ram += n
+    return {
+        "elf": str(elf), "flash_bytes": flash, "ram_bytes": ram, "symbols": symbols,
+        "ram_symbols": [x for x in symbols if x["type"] not in "Tt"],
+        "uses_malloc": bool(malloc), "malloc_symbols": sorted(set(malloc)), "undefined_symbols": [],
+        "stack_dynamic": [], "stack_forward_chain_bytes": None, "stack_inverse_chain_bytes": None,
     }

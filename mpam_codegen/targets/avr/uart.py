@@ -23,7 +23,7 @@ import struct
 from dataclasses import dataclass, field
 from typing import Dict, List, Sequence, Tuple
 
-__all__ = ["Layout", "UartRun", "UartError", "uart_lines", "hex_to_float", "parse"]
+__all__ = ["Layout", "UartRun", "UartError", "uart_lines", "serial_lines", "hex_to_float", "parse"]
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 # simavr 1.6 prints UART0 bytes via AVR_LOG(LOG_OUTPUT, FONT_GREEN "%s\n" FONT_DEFAULT):
@@ -72,6 +72,28 @@ def uart_lines(output: str) -> List[str]:
         m = _LINE.search(_ANSI.sub("", r).strip())
         if m:
             lines.append(m.group(1).strip())
+    return lines
+
+
+def serial_lines(output: str) -> List[str]:
+    """What a program (an Arduino sketch) printed on USART0, one string per line, as simavr shows it.
+
+    simavr 1.6 prints a chunk per '\\n' (or per 256 bytes) with every control character shown
+    as '.': the '\\r\\n' of ``Serial.println`` ends a chunk as "..", which is removed; a
+    '.' inside a line (a decimal point) is kept.  Without simavr's colour codes, lines are
+    split at '\\n' and trailing dots are removed likewise.
+    """
+    chunks = _GREEN_CHUNK.findall(output)
+    if not chunks:
+        chunks = [c for c in _ANSI.sub("", output).split("\n") if c.endswith(".")]
+    lines, part = [], ""
+    for c in chunks:
+        part += c
+        if c.endswith("."):      # a '\\n' ended this chunk (a chunk of 256 bytes goes on in the next one)
+            lines.append(part.rstrip("."))
+            part = ""
+    if part:
+        lines.append(part)
     return lines
 
 
