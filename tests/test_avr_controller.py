@@ -44,11 +44,12 @@ MIN_SETTLED_FRACTION = 0.25      # the step's last quarter at least must be in t
 
 # Telemetry line "t ..." (controller.c, telemetry_task), PLANT_SIM build.
 T_COLS = ("ms", "dl_set_um", "p_set", "p_meas", "dl_model_um", "duty_in", "duty_out",
-          "cyc_ctrl", "cyc_model", "cyc_loop_max", "flags", "skipped", "p_plant")
+          "cyc_ctrl", "cyc_model", "cyc_loop_max", "flags", "skipped", "fault", "p_plant")
 # Summary line "d ..." (controller.c, summary).
 D_COLS = ("ticks", "model_runs", "skipped", "loop_min", "loop_max", "ctrl_max",
-          "model_min", "model_max", "isr_max", "inverse_max", "telemetry_max", "tx_dropped")
-F_SENSOR, F_OVERP, F_OFF = 0x01, 0x02, 0x04
+          "model_min", "model_max", "isr_max", "inverse_max", "telemetry_max", "tx_dropped",
+          "rx_rejected")
+F_SENSOR, F_OVERP, F_OFF, F_FAULT = 0x01, 0x02, 0x04, 0x40
 
 
 def _require_toolchain() -> None:
@@ -217,7 +218,10 @@ def test_closed_loop_settles(workdir):
     assert np.all(np.diff(t["ms"]) > 0) and np.max(np.diff(t["ms"])) <= 40, \
         "telemetry not periodic"
     flags = t["flags"].astype(int)
-    assert not np.any(flags & (F_SENSOR | F_OVERP)), "sensor-fault or over-pressure flag raised"
+    assert not np.any(flags & (F_SENSOR | F_OVERP | F_FAULT)), \
+        "sensor-fault, over-pressure or latched-fault flag raised"
+    assert not np.any(t["fault"]), f"a fault latched: {sorted(set(t['fault'].astype(int)))}"
+    assert run.summary["rx_rejected"] == 0, "the firmware rejected a scripted line"
 
     # Setpoint changes as the firmware saw them (the acks, in order) and in the trace.
     sets = [int(a[1]) for a in run.acks if a[0] == "s"]

@@ -37,6 +37,21 @@
 #define UART_BAUD_TOL 3
 #endif
 
+/* A partial line (no '\n' or '\r' yet) whose first byte is older than this is
+ * discarded ("e 5 timeout"): a line cut short cannot merge with the next one. 31 bytes
+ * take 2.7 ms at 115200 baud; 100 ms leaves room for USB-serial latency (the Mega's
+ * 16U2 forwards within a few ms). Interactive terminals must send whole lines. */
+#ifndef RX_LINE_TIMEOUT_MS
+#define RX_LINE_TIMEOUT_MS 100UL
+#endif
+/* Checksums (NMEA style: "<line>*hh", hh = XOR of all bytes before '*', two hex digits):
+ * 0 = optional (a line with "*hh" is checked, one without is accepted; output plain),
+ * 1 = required (lines without are rejected, "e 9 no_checksum"; every output line ends
+ * in "*hh"). The command "k 0" / "k 1" switches at run time. */
+#ifndef UART_CHECKSUM
+#define UART_CHECKSUM 0
+#endif
+
 /* ------------------------------------------------------ pressure transducer */
 
 /* Ratiometric transducer with analog output, e.g. Honeywell ABP/SSC "...150PGAA5":
@@ -70,7 +85,8 @@
 #define ADC_CHANNEL 0
 #endif
 /* Sensor-fault window, ADC codes. Outside it (wire off, short, sensor diagnostic
- * output) the controller closes the inflate valve and opens the bleed valve fully.
+ * output, pressure beyond the transducer's range) a fault latches in every state: the
+ * inflate valve closes and the bleed valve opens fully.
  * 41 / 983 are 4 % / 96 % of Vref, i.e. -7.5 % / +107.5 % of full scale. */
 #ifndef ADC_FAULT_LO
 #define ADC_FAULT_LO 41U
@@ -81,18 +97,61 @@
 
 /* ----------------------------------------------------------------- safety */
 
-/* Over-pressure: above P_LIMIT (measured) the inflate valve is closed and the bleed
- * valve opened fully, whatever the PI says. The model is valid up to <SCENE>_P_MAX
- * (800 kPa for mpam60); the reservoir is at 1 MPa. */
+/* Over-pressure: above P_LIMIT (measured) a fault latches in every state (off, on,
+ * fault): the inflate valve is closed and the bleed valve opened fully until "r" is
+ * accepted (only below P_LIMIT). The model is valid up to <SCENE>_P_MAX (800 kPa for
+ * mpam60); the reservoir is at 1 MPa. */
 #ifndef P_LIMIT
 #define P_LIMIT 850000.0f           /* Pa */
 #endif
 
-/* Optional watchdog (avr/wdt.h constant, e.g. WDTO_120MS; WDTO_15MS is 0 and therefore
- * means off too), reset by the main loop while ticks advance. 0 = off. Off by default: old Arduino Mega 2560 bootloaders do
- * not clear the watchdog after a watchdog reset and then loop in reset. */
+/* Watchdog: an avr/wdt.h constant, WDTO_15MS (0) .. WDTO_8S (9), or -1 = off (not for a
+ * rig). Started in boot_safe() before the C start-up; the main loop resets it once per
+ * tick it processes, so it expires when the tick interrupt stops, interrupts stay off,
+ * or the main loop hangs. The period is 2048 << n cycles of the 128 kHz watchdog
+ * oscillator (nominal 16 ms for WDTO_15MS; the oscillator varies with supply and
+ * temperature). The longest gap between two resets of it measured in simavr is 3.3 ms
+ * (under a flood of setpoints; docs/controller.md), so 16 ms leaves a factor of 4.8
+ * while bounding how long a hung CPU holds the valves.
+ * After a watchdog reset the ATmega2560 keeps the watchdog running at 16 ms: the
+ * bootloader must cope (Mega 2560 boards with an old stk500v2 bootloader loop in reset;
+ * the pins then stay inputs and the pull-downs keep both valves closed). */
 #ifndef CONTROLLER_WATCHDOG
-#define CONTROLLER_WATCHDOG 0
+#define CONTROLLER_WATCHDOG WDTO_15MS
+#endif
+
+/* Bleed valve at boot (boot_safe(), the first code after reset): 0 = closed, i.e. both
+ * valves closed (hold), the same state as during reset and in the bootloader, when the
+ * pins are inputs and the drivers' pull-downs close both valves; opening the serial port
+ * resets the Mega (DTR), and a closed bleed then does not move the actuator. 1 = open
+ * (vent at every reset, and the controller stays off venting until the first setpoint;
+ * "x" and "r" still give hold; pair it with a pull-up on the bleed driver's input so
+ * that the bleed is open during reset too). After a watchdog or brown-out reset the bleed is
+ * opened whatever this says, and the fault stays latched until "r". Over-pressure is
+ * checked from the first tick (about 1 ms after reset) in every state. */
+#ifndef BOOT_BLEED_OPEN
+#define BOOT_BLEED_OPEN 0
+#endif
+
+/* Plausibility of the pressure while inflating: if the inflate valve has been open at
+ * least PLAUS_DUTY for PLAUS_WINDOW_MS and the measured pressure has not risen by
+ * PLAUS_MIN_RISE over that window, the sensor (or the supply, or the inflate valve, or
+ * the line to the actuator) is not what the controller thinks: fault "no_rise", vent.
+ * Defaults from the plant (docs/controller.md, "Plausibility"): with supply 1 MPa, TAU
+ * 50 ms, K_IN = 1, K_LEAK = 0.01 the pressure rises at least 1.33 kPa/ms at half duty
+ * anywhere below P_LIMIT, i.e. 26.6 kPa in 20 ms: the threshold 10 kPa (8 ADC codes) is
+ * 2.7 times below it, and a valve dead time of up to 12 ms still leaves 10.6 kPa. On a
+ * rig, measure the slowest rise at PLAUS_DUTY near P_LIMIT (valve dead time included)
+ * and keep PLAUS_MIN_RISE at most half of it. The window bounds how long a stuck sensor
+ * lets the valve inflate. */
+#ifndef PLAUS_DUTY
+#define PLAUS_DUTY 0.5f             /* inflate duty at or above which the rise is checked */
+#endif
+#ifndef PLAUS_WINDOW_MS
+#define PLAUS_WINDOW_MS 20UL        /* ms (2 .. 200 ticks) */
+#endif
+#ifndef PLAUS_MIN_RISE
+#define PLAUS_MIN_RISE 10000.0f     /* Pa over the window */
 #endif
 
 /* --------------------------------------------------------- PI on pressure */

@@ -8,15 +8,22 @@
  *   D0/D1 UART0 (USB serial): setpoints in, telemetry out
  *
  * Every 1 ms (Timer1 CTC) the tick interrupt reads the ADC (the conversion started one
- * tick earlier), scales it to a pressure, runs a PI loop on pressure with anti-windup and
- * writes the two valve duties (Timer4 fast PWM). The main loop, woken by the tick, runs
- * the generated static model <scene>_forward on that tick's pressure (the model's
- * displacement estimate), parses commands from the UART receive ring buffer (a setpoint
- * dl goes through <scene>_inverse once, when it arrives) and sends telemetry from a
- * transmit ring buffer. The pressure loop therefore keeps its 1 kHz rate whatever the
- * model costs; the model's estimate is refreshed every tick as long as
- * control + model fit into one tick, which the firmware measures (Timer5, clk/1,
- * free running) and reports.
+ * tick earlier), scales it to a pressure, checks it (sensor range, over-pressure,
+ * plausibility of the pressure rise while inflating) in every state, runs a PI loop on
+ * pressure with anti-windup while the controller is on and writes the two valve duties
+ * (Timer4 fast PWM). A fault latches: the valves stay in the safe state (inflate closed,
+ * bleed fully open) until the clear command "r" is accepted. The main loop, woken by the
+ * tick, runs the generated static model <scene>_forward on that tick's pressure (the
+ * model's displacement estimate), parses commands from the UART receive ring buffer (a
+ * setpoint dl goes through <scene>_inverse once, when it arrives), reports faults and
+ * sends telemetry from a transmit ring buffer, and resets the watchdog while ticks
+ * advance. The pressure loop therefore keeps its 1 kHz rate whatever the model costs; the
+ * model's estimate is refreshed every tick as long as control + model fit into one tick,
+ * which the firmware measures (Timer5, clk/1, free running) and reports.
+ *
+ * At reset, before the C start-up, boot_safe() (section .init3) closes the inflate valve,
+ * sets the bleed valve (BOOT_BLEED_OPEN; always open after a watchdog or brown-out reset),
+ * saves the reset cause and starts the watchdog (CONTROLLER_WATCHDOG).
  *
  * -DPLANT_SIM: the ADC is replaced by a first-order pneumatic plant integrated in the
  * tick interrupt, a scripted setpoint sequence is fed through the receive path, and the
@@ -71,24 +78,93 @@ typedef char scene_real_must_be_float[(sizeof(S_REAL) == sizeof(float)) ? 1 : -1
 #error "CTRL_LOOP_HZ out of range (Timer1 at clk/1; the ADC needs ~1700 cycles)"
 #endif
 #define TICK_S (1.0f / (float)CTRL_LOOP_HZ)
-#if PWM_TOP < 99U || PWM_TOP > 65535U
+#if PWM_TOP < 99U || PWM_TOP > 65534U
 #error "PWM_TOP out of range"
 #endif
 #if ADC_CHANNEL < 0 || ADC_CHANNEL > 7
 #error "ADC_CHANNEL must be 0..7 (A0..A7)"
+#endif
+#if CONTROLLER_WATCHDOG < -1 || CONTROLLER_WATCHDOG > 9
+#error "CONTROLLER_WATCHDOG must be an avr/wdt.h WDTO_ constant (0..9) or -1 (off)"
+#endif
+#if BOOT_BLEED_OPEN != 0 && BOOT_BLEED_OPEN != 1
+#error "BOOT_BLEED_OPEN must be 0 or 1"
 #endif
 
 /* p = adc * ADC_GAIN + ADC_OFFSET (config.h: the transducer's transfer function). */
 #define ADC_GAIN   (XDCR_P_FS / (XDCR_OUT_SPAN * ADC_COUNTS))
 #define ADC_OFFSET ((ADC_CODE_OFFSET / ADC_COUNTS - XDCR_OUT_MIN) / XDCR_OUT_SPAN * XDCR_P_FS)
 
-/* status flags (telemetry) */
-#define F_SENSOR   0x01u   /* ADC code outside the fault window: inflate closed, bleed open */
-#define F_OVERP    0x02u   /* p_meas > P_LIMIT: inflate closed, bleed open */
-#define F_OFF      0x04u   /* controller off (no setpoint yet, or "x"): both valves closed */
+/* plausibility (config.h): window in ticks, duty threshold in timer counts, rise in codes */
+#define PL_TICKS ((uint16_t)((PLAUS_WINDOW_MS * CTRL_LOOP_HZ + 500UL) / 1000UL))
+#if PLAUS_WINDOW_MS < 2 || (PLAUS_WINDOW_MS * CTRL_LOOP_HZ) / 1000UL > 200UL
+#error "PLAUS_WINDOW_MS out of range (2 ms .. 200 ticks)"
+#endif
+#define PL_HI_MIN ((uint16_t)(PLAUS_DUTY * (float)(PWM_TOP + 1UL) + 0.5f))
+#define PL_RISE_CODES ((int16_t)(PLAUS_MIN_RISE / ADC_GAIN + 0.999f))  /* ceil */
+#define RX_TIMEOUT_TICKS ((uint32_t)((RX_LINE_TIMEOUT_MS * CTRL_LOOP_HZ + 999UL) / 1000UL))
+
+#define HI_FULL ((uint16_t)(PWM_TOP + 1UL))   /* timer counts high per period at 100 % */
+
+/* status flags (telemetry): conditions of this tick, and the state */
+#define F_SENSOR   0x01u   /* ADC code outside the fault window */
+#define F_OVERP    0x02u   /* p_meas > P_LIMIT */
+#define F_OFF      0x04u   /* not regulating: controller off, or a fault latched */
 #define F_CLAMPED  0x08u   /* last setpoint was outside the model's range: clamped */
 #define F_SAT      0x10u   /* PI output saturated */
 #define F_MODEL    0x20u   /* the model's input was outside [P_MIN, P_MAX] (status != 0) */
+#define F_FAULT    0x40u   /* a fault is latched: valves in the safe state */
+
+/* latched faults (telemetry column "fault", event line "f") */
+#define FAULT_SENSOR_LO 0x01u  /* ADC code below ADC_FAULT_LO (open sensor, 0 V) */
+#define FAULT_SENSOR_HI 0x02u  /* ADC code above ADC_FAULT_HI (short to 5 V, beyond range) */
+#define FAULT_OVERP     0x04u  /* p_meas > P_LIMIT */
+#define FAULT_NO_RISE   0x08u  /* inflating without the pressure rise (plausibility) */
+#define FAULT_WDT       0x10u  /* the last reset was the watchdog's */
+#define FAULT_BOR       0x20u  /* the last reset was a brown-out */
+
+/* rejection reasons: "e <code> <name>" */
+#define E_FRAMING   1u
+#define E_OVERRUN   2u
+#define E_BYTE      3u
+#define E_LONG      4u
+#define E_TIMEOUT   5u
+#define E_NUMBER    6u
+#define E_COMMAND   7u
+#define E_CHECKSUM  8u
+#define E_NOCHECK   9u
+#define E_FAULT    10u
+#define E_ACTIVE   11u
+
+/* ------------------------------------------------------------- boot (.init3) */
+
+/* MCUSR as found at reset (PORF 0x01, EXTRF 0x02, BORF 0x04, WDRF 0x08, JTRF 0x10).
+ * .noinit: the C start-up, which runs after .init3, must not clear it. */
+static uint8_t boot_mcusr __attribute__((section(".noinit")));
+
+/* First code after reset, called from .init3 (the stack pointer and r1 = 0 are set by
+ * then; .data and .bss are not yet): inflate valve closed, bleed valve open after a
+ * watchdog or brown-out reset (or with BOOT_BLEED_OPEN), otherwise closed; then the reset
+ * cause is saved and the watchdog started (a watchdog reset leaves it running at 16 ms:
+ * this sets the period). During reset itself the pins are inputs and the drivers'
+ * pull-downs close both valves. An ordinary function called from .init3 rather than a
+ * naked one in it: -fstack-usage cannot size naked functions. */
+void boot_safe(void) __attribute__((used, noinline));
+void boot_safe(void)
+{
+    uint8_t m = MCUSR;
+    uint8_t vent = (uint8_t)(BOOT_BLEED_OPEN || (m & (_BV(WDRF) | _BV(BORF))));
+    PORTH = (uint8_t)((PORTH & (uint8_t)~(_BV(PH3) | _BV(PH4))) | (vent ? _BV(PH4) : 0u));
+    DDRH |= _BV(PH3) | _BV(PH4);         /* OC4A = D6 inflate, OC4B = D7 bleed */
+    MCUSR = 0;
+    boot_mcusr = m;
+#if CONTROLLER_WATCHDOG >= 0
+    wdt_enable(CONTROLLER_WATCHDOG);
+#else
+    wdt_disable();
+#endif
+}
+__asm__(".section .init3,\"ax\",@progbits\n\tcall boot_safe\n\t.text\n");
 
 /* ------------------------------------------------------ Timer5 cycle counter */
 
@@ -136,22 +212,35 @@ static uint16_t cyc_since(uint32_t t0)
 
 #define RX_SIZE 64u                      /* powers of two */
 #define TX_SIZE 256u
+#define RX_ERR_BITS (_BV(FE0) | _BV(DOR0) | _BV(UPE0))
 static volatile uint8_t rx_buf[RX_SIZE];
+static volatile uint8_t rx_st[RX_SIZE];  /* per byte: FE0, UPE0 of its frame; DOR0 = bytes
+                                            were lost just before it (USART or ring) */
 static volatile uint8_t rx_head, rx_tail;
-static volatile uint8_t rx_overrun;
+static volatile uint8_t rx_lost;         /* the ring was full: a byte was dropped */
 static volatile uint8_t tx_buf[TX_SIZE];
 static volatile uint8_t tx_head, tx_tail;
-static uint16_t tx_dropped;              /* telemetry lines dropped (buffer full) */
+static uint16_t tx_dropped;              /* lines dropped (transmit buffer full) */
+static uint8_t cks_mode = UART_CHECKSUM; /* 1: "*hh" required on input, sent on output */
 
+/* The error flags in UCSR0A belong to the frame at the head of the receive FIFO: read
+ * them before UDR0. DOR0 set means one or more frames were lost between the previous
+ * frame read and this one. */
 ISR(USART0_RX_vect)
 {
+    uint8_t st = (uint8_t)(UCSR0A & RX_ERR_BITS);
     uint8_t c = UDR0;
     uint8_t next = (uint8_t)((rx_head + 1u) & (RX_SIZE - 1u));
     if (next != rx_tail) {
+        if (rx_lost) {
+            st |= _BV(DOR0);
+            rx_lost = 0;
+        }
         rx_buf[rx_head] = c;
+        rx_st[rx_head] = st;
         rx_head = next;
     } else {
-        rx_overrun = 1;
+        rx_lost = 1;
     }
 }
 
@@ -165,16 +254,18 @@ ISR(USART0_UDRE_vect)
     }
 }
 
+/* U2X0 and the frame format before UBRR0L: the baud rate takes effect with the UBRR0L
+ * write (and simavr computes its byte time then, from the bits set at that moment). */
 static void uart_init(void)
 {
-    UBRR0H = UBRRH_VALUE;
-    UBRR0L = UBRRL_VALUE;
 #if USE_2X
     UCSR0A = _BV(U2X0);
 #else
     UCSR0A = 0;
 #endif
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);  /* 8N1 */
+    UBRR0H = UBRRH_VALUE;
+    UBRR0L = UBRRL_VALUE;
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 }
 
@@ -211,7 +302,7 @@ static void tx_line_wait(const char *s, uint8_t n)
 
 /* Line builder: decimal integers separated by spaces, no '.' anywhere. */
 typedef struct {
-    char b[120];
+    char b[124];
     uint8_t n;
 } line_t;
 
@@ -224,7 +315,7 @@ static void ln_start(line_t *l, char tag)
 static void ln_str_P(line_t *l, const char *s)
 {
     char c;
-    while ((c = (char)pgm_read_byte(s++)) != '\0' && l->n < sizeof l->b - 1u) {
+    while ((c = (char)pgm_read_byte(s++)) != '\0' && l->n < sizeof l->b - 5u) {
         l->b[l->n++] = c;
     }
 }
@@ -271,9 +362,10 @@ static void ln_digits(line_t *l, uint32_t v)
     l->b[l->n++] = (char)('0' + (uint8_t)w);
 }
 
+/* room for 13 characters is kept, plus 4 for ln_end's "*hh\n" */
 static void ln_u32(line_t *l, uint32_t v)
 {
-    if (l->n + 12u > sizeof l->b) {
+    if (l->n + 12u + 4u > sizeof l->b) {
         return;
     }
     l->b[l->n++] = ' ';
@@ -282,7 +374,7 @@ static void ln_u32(line_t *l, uint32_t v)
 
 static void ln_i32(line_t *l, int32_t v)
 {
-    if (l->n + 13u > sizeof l->b) {
+    if (l->n + 13u + 4u > sizeof l->b) {
         return;
     }
     l->b[l->n++] = ' ';
@@ -294,8 +386,29 @@ static void ln_i32(line_t *l, int32_t v)
     }
 }
 
+static char hex_digit(uint8_t v)
+{
+    return (char)(v < 10u ? (uint8_t)('0' + v) : (uint8_t)('A' - 10u + v));
+}
+
+static uint8_t xor_sum(const char *s, uint8_t n)
+{
+    uint8_t x = 0;
+    while (n--) {
+        x ^= (uint8_t)*s++;
+    }
+    return x;
+}
+
+/* End the line: "*hh" (XOR of all bytes before '*', NMEA style) in checksum mode, '\n'. */
 static uint8_t ln_end(line_t *l)
 {
+    if (cks_mode) {
+        uint8_t x = xor_sum(l->b, l->n);
+        l->b[l->n++] = '*';
+        l->b[l->n++] = hex_digit((uint8_t)(x >> 4));
+        l->b[l->n++] = hex_digit((uint8_t)(x & 15u));
+    }
     l->b[l->n++] = '\n';
     return l->n;
 }
@@ -311,11 +424,53 @@ static int32_t round_i32(float x)
     return (int32_t)(x >= 0.0f ? x + 0.5f : x - 0.5f);
 }
 
+/* Space-separated names of the set bits of v (tables in program memory). */
+static void ln_names(line_t *l, uint8_t v, const char *const *names_P, uint8_t n)
+{
+    uint8_t i;
+    for (i = 0; i < n; i++) {
+        if (v & (uint8_t)(1u << i)) {
+            ln_str_P(l, (const char *)pgm_read_word(&names_P[i]));
+        }
+    }
+}
+
+static const char fn0[] PROGMEM = " sensor_low";
+static const char fn1[] PROGMEM = " sensor_high";
+static const char fn2[] PROGMEM = " overpressure";
+static const char fn3[] PROGMEM = " no_rise";
+static const char fn4[] PROGMEM = " watchdog_reset";
+static const char fn5[] PROGMEM = " brownout_reset";
+static const char *const fault_names[6] PROGMEM = {fn0, fn1, fn2, fn3, fn4, fn5};
+
+static const char rn0[] PROGMEM = " power_on";
+static const char rn1[] PROGMEM = " external";
+static const char rn2[] PROGMEM = " brown_out";
+static const char rn3[] PROGMEM = " watchdog";
+static const char rn4[] PROGMEM = " jtag";
+static const char *const reset_names[5] PROGMEM = {rn0, rn1, rn2, rn3, rn4};
+
+static const char en1[] PROGMEM = " framing";
+static const char en2[] PROGMEM = " overrun";
+static const char en3[] PROGMEM = " bad_byte";
+static const char en4[] PROGMEM = " too_long";
+static const char en5[] PROGMEM = " timeout";
+static const char en6[] PROGMEM = " bad_number";
+static const char en7[] PROGMEM = " unknown_command";
+static const char en8[] PROGMEM = " checksum";
+static const char en9[] PROGMEM = " no_checksum";
+static const char en10[] PROGMEM = " fault_latched";
+static const char en11[] PROGMEM = " fault_active";
+static const char *const error_names[11] PROGMEM = {
+    en1, en2, en3, en4, en5, en6, en7, en8, en9, en10, en11
+};
+
 /* --------------------------------------------------- state shared with the ISR */
 
 /* written by the main loop (with interrupts off), read by the tick ISR */
 static volatile float p_set;             /* Pa */
 static volatile uint8_t ctrl_on;
+static volatile uint8_t off_vent = BOOT_BLEED_OPEN; /* off after boot: bleed open, not hold */
 
 /* written by the tick ISR, read by the main loop with interrupts off */
 static volatile uint32_t tick_count;     /* ticks (ms at 1 kHz) since start */
@@ -328,7 +483,16 @@ static volatile uint16_t cyc_ctrl_max;
 static volatile uint32_t isr_cyc_sum;    /* cycles spent inside the tick ISR, total */
 static volatile uint16_t isr_cyc_max;
 
+/* faults: set by the ISR; cleared only by the main loop ("r", interrupts off) */
+static volatile uint8_t fault_latched;   /* FAULT_* bits latched so far */
+static volatile uint8_t fault_cond;      /* FAULT_* conditions present at the last tick */
+static volatile uint32_t fault_tick;     /* tick at which a fault bit was last newly latched */
+static volatile uint16_t fault_adc;      /* its ADC code and pressure */
+static volatile float fault_p;
+
 static float integ;                      /* PI integrator (ISR only) */
+static uint16_t pl_hist[PL_TICKS];       /* plausibility: ADC codes of the last ticks */
+static uint8_t pl_idx, pl_n;             /* ISR only */
 static uint16_t cyc_work_ovh;            /* cycles of an empty work_start/work_cycles */
 
 /* Cycles of a piece of main-loop work: wall cycles minus the tick ISRs that interrupted
@@ -368,24 +532,53 @@ static uint16_t work_cycles(const work_t *w)
 static uint16_t duty_to_high(float d)
 {
     uint16_t n = (uint16_t)(d * (float)(PWM_TOP + 1UL) + 0.5f);
-    return n > (uint16_t)PWM_TOP + 1u ? (uint16_t)PWM_TOP + 1u : n;
+    return n > HI_FULL ? HI_FULL : n;
 }
 
 /* high = timer clocks high per period, 0..PWM_TOP+1. Fast PWM, non-inverting: the
- * output is high for OCR4x + 1 clocks; 0 disconnects the pin (PORTH low). */
-static void valves_write(uint16_t hi_in, uint16_t hi_out)
+ * output is high for OCR4x + 1 clocks. 0 and 100 % disconnect the pin from the timer and
+ * drive it from PORTH (low / high): no 62.5 ns spike per period, and the same pin state
+ * as boot_safe() sets. The port bit is set before the timer lets go of the pin. */
+static void valve_in_write(uint16_t hi)
 {
-    if (hi_in == 0u) {
+    if (hi == 0u) {
+        PORTH &= (uint8_t)~_BV(PH3);
+        TCCR4A &= (uint8_t)~_BV(COM4A1);
+    } else if (hi >= HI_FULL) {
+        PORTH |= _BV(PH3);
         TCCR4A &= (uint8_t)~_BV(COM4A1);
     } else {
-        OCR4A = hi_in - 1u;
+        OCR4A = hi - 1u;
         TCCR4A |= _BV(COM4A1);
     }
-    if (hi_out == 0u) {
+}
+
+static void valve_out_write(uint16_t hi)
+{
+    if (hi == 0u) {
+        PORTH &= (uint8_t)~_BV(PH4);
+        TCCR4A &= (uint8_t)~_BV(COM4B1);
+    } else if (hi >= HI_FULL) {
+        PORTH |= _BV(PH4);
         TCCR4A &= (uint8_t)~_BV(COM4B1);
     } else {
-        OCR4B = hi_out - 1u;
+        OCR4B = hi - 1u;
         TCCR4A |= _BV(COM4B1);
+    }
+}
+
+/* The valve that closes is written first: switching from bleed to inflate (or back)
+ * never has both open, not even for the few cycles between the two writes. */
+static void valves_write(uint16_t hi_in, uint16_t hi_out)
+{
+    hi_in = hi_in > HI_FULL ? HI_FULL : hi_in;
+    hi_out = hi_out > HI_FULL ? HI_FULL : hi_out;
+    if (hi_in == 0u) {
+        valve_in_write(0);
+        valve_out_write(hi_out);
+    } else {
+        valve_out_write(hi_out);
+        valve_in_write(hi_in);
     }
     ocr_in = hi_in;
     ocr_out = hi_out;
@@ -406,14 +599,15 @@ static void valves_command(float u)
     valves_write(a, b);
 }
 
+/* Timer4: mode 14 fast PWM, TOP = ICR4, clk/1; outputs disconnected (the pins keep the
+ * state boot_safe() gave them until the first tick). */
 static void pwm_init(void)
 {
-    PORTH &= (uint8_t)~(_BV(PH3) | _BV(PH4));
-    DDRH |= _BV(PH3) | _BV(PH4);         /* OC4A = D6, OC4B = D7 */
+    TCCR4A = _BV(WGM41);
+    TCCR4B = _BV(WGM43) | _BV(WGM42);
     ICR4 = PWM_TOP;
     OCR4A = 0;
     OCR4B = 0;
-    TCCR4A = _BV(WGM41);                 /* mode 14: fast PWM, TOP = ICR4; outputs off */
     TCCR4B = _BV(WGM43) | _BV(WGM42) | _BV(CS40);
 }
 
@@ -423,19 +617,20 @@ static void pwm_init(void)
 static float plant_p = PLANT_P0;         /* Pa, the simulated actuator pressure */
 static uint16_t plant_adc;               /* code "converted" at the last tick */
 
-/* Duty the pin really outputs: (OCR4x + 1) / (TOP + 1) when connected. */
-static float pin_duty(uint8_t com_bit, uint16_t ocr)
+/* Duty the pin really outputs: (OCR4x + 1) / (TOP + 1) when connected to the timer,
+ * else the port bit. */
+static float pin_duty(uint8_t com_bit, uint8_t port_bit, uint16_t ocr)
 {
     if (!(TCCR4A & _BV(com_bit))) {
-        return 0.0f;
+        return (PORTH & _BV(port_bit)) ? 1.0f : 0.0f;
     }
     return (float)(ocr + 1u) * (1.0f / (float)(PWM_TOP + 1UL));
 }
 
 static void plant_step(void)
 {
-    float d_in = pin_duty(COM4A1, OCR4A);
-    float d_out = pin_duty(COM4B1, OCR4B);
+    float d_in = pin_duty(COM4A1, PH3, OCR4A);
+    float d_out = pin_duty(COM4B1, PH4, OCR4B);
     float p = plant_p;
     p += (PLANT_K_IN * d_in * (PLANT_P_SUPPLY - p) - PLANT_K_OUT * d_out * p - PLANT_K_LEAK * p)
          * (TICK_S / PLANT_TAU);
@@ -477,23 +672,68 @@ static void adc_init(void)
 
 /* ------------------------------------------------------------- control tick */
 
+/* Safety first, in every state (off, on, fault): sensor window, over-pressure and the
+ * plausibility of the pressure rise while inflating; any of them latches a fault, and
+ * a latched fault holds the valves in the safe state (inflate closed, bleed fully
+ * open). Only then, with no fault latched, the controller's state: off = both valves
+ * closed (hold), on = PI. */
 static void control_step(uint16_t raw)
 {
     float p = (float)raw * ADC_GAIN + ADC_OFFSET;
-    float u;
     uint8_t f = (uint8_t)(ctrl_flags & F_CLAMPED);
-    if (raw < ADC_FAULT_LO || raw > ADC_FAULT_HI) {
+    uint8_t cond = 0, latched;
+    uint16_t old;
+    if (raw < ADC_FAULT_LO) {
+        cond = FAULT_SENSOR_LO;
         f |= F_SENSOR;
+    } else if (raw > ADC_FAULT_HI) {
+        cond = FAULT_SENSOR_HI;
+        f |= F_SENSOR;
+    }
+    if (p > P_LIMIT) {
+        cond |= FAULT_OVERP;
+        f |= F_OVERP;
+    }
+    /* Plausibility: the inflate valve was open at least PLAUS_DUTY during each of the
+     * last PL_TICKS + 1 ticks, so the pressure must have risen by PLAUS_MIN_RISE over the
+     * last PL_TICKS samples. */
+    old = pl_hist[pl_idx];
+    pl_hist[pl_idx] = raw;
+    if (++pl_idx >= PL_TICKS) {
+        pl_idx = 0;
+    }
+    if (ocr_in >= PL_HI_MIN) {
+        if (pl_n <= PL_TICKS) {
+            pl_n++;
+        }
+        if (pl_n > PL_TICKS && (int16_t)(raw - old) < PL_RISE_CODES) {
+            cond |= FAULT_NO_RISE;
+        }
+    } else {
+        pl_n = 0;
+    }
+    latched = fault_latched;
+    if (cond & (uint8_t)~latched) {
+        latched |= cond;
+        fault_latched = latched;
+        fault_tick = tick_count;
+        fault_adc = raw;
+        fault_p = p;
+    }
+    fault_cond = cond;
+    if (latched) {
+        f |= F_FAULT | F_OFF;
         integ = 0.0f;
-        u = -1.0f;
+        valves_write(0, HI_FULL);
     } else if (!ctrl_on) {
         f |= F_OFF;
         integ = 0.0f;
-        u = 0.0f;
+        valves_write(0, off_vent ? HI_FULL : 0u);
     } else {
         float e = p_set - p;
         float up = PI_KP * e;
         float v = up + integ;
+        float u;
         /* conditional integration: only near the setpoint (|e| < PI_I_BAND), and not
          * while the output is saturated and e pushes it further out */
         if (__builtin_fabsf(e) < PI_I_BAND
@@ -513,15 +753,8 @@ static void control_step(uint16_t raw)
             u = -1.0f;
             f |= F_SAT;
         }
-        if (p > P_LIMIT) {
-            f |= F_OVERP;
-            u = -1.0f;
-            if (integ > 0.0f) {
-                integ = 0.0f;
-            }
-        }
+        valves_command(u);
     }
-    valves_command(u);
     p_meas = p;
     adc_raw = raw;
     ctrl_flags = f;
@@ -559,12 +792,12 @@ ISR(TIMER1_COMPA_vect)
 static void tick_init(void)
 {
     TCCR1A = 0;
-    TCCR1B = 0;
+    TCCR1B = _BV(WGM12);                 /* CTC, TOP = OCR1A, stopped */
     TCNT1 = 0;
     OCR1A = (uint16_t)(TICK_COUNTS - 1UL);
     TIFR1 = _BV(OCF1A);
     TIMSK1 = _BV(OCIE1A);
-    TCCR1B = _BV(WGM12) | _BV(CS10);     /* CTC, TOP = OCR1A, clk/1 */
+    TCCR1B = _BV(WGM12) | _BV(CS10);     /* clk/1 */
 }
 
 static void cycle_counter_init(void)
@@ -599,6 +832,17 @@ static uint16_t cyc_model, cyc_model_min = 0xffffu, cyc_model_max;
 static uint16_t cyc_loop, cyc_loop_min = 0xffffu, cyc_loop_max; /* control + model */
 static uint16_t cyc_inverse_max, cyc_telemetry_max;
 static int32_t dl_set_um;                /* setpoint as received, um */
+static uint16_t rx_rejected;             /* lines rejected */
+static uint8_t fault_reported;           /* latched bits already sent as "f" lines */
+
+static uint32_t ticks_now(void)
+{
+    uint32_t t;
+    cli();
+    t = tick_count;
+    sei();
+    return t;
+}
 
 static void model_task(void)
 {
@@ -642,7 +886,7 @@ static void model_task(void)
 
 /* d <ticks> <model runs> <model ticks skipped> <loop min> <loop max> <control max>
  *   <model min> <model max> <tick ISR max> <inverse max> <telemetry max>
- *   <telemetry lines dropped> */
+ *   <lines dropped> <lines rejected> */
 static void summary(void)
 {
     line_t l;
@@ -666,6 +910,7 @@ static void summary(void)
     ln_u32(&l, cyc_inverse_max);
     ln_u32(&l, cyc_telemetry_max);
     ln_u32(&l, tx_dropped);
+    ln_u32(&l, rx_rejected);
     tx_line(l.b, ln_end(&l));
 }
 
@@ -675,6 +920,7 @@ static void set_pressure(float p, uint8_t clamped)
     cli();
     p_set = p;
     ctrl_on = 1;
+    off_vent = 0;
     ctrl_flags = (uint8_t)((ctrl_flags & (uint8_t)~F_CLAMPED) | (clamped ? F_CLAMPED : 0u));
     SREG = sreg;
 }
@@ -684,7 +930,7 @@ static uint8_t parse_i32(const char *s, int32_t *out)
 {
     int32_t v = 0;
     uint8_t neg = 0, nd = 0;
-    while (*s == ' ' || *s == '\t') {
+    while (*s == ' ') {
         s++;
     }
     if (*s == '-' || *s == '+') {
@@ -699,7 +945,7 @@ static uint8_t parse_i32(const char *s, int32_t *out)
         nd++;
         s++;
     }
-    while (*s == ' ' || *s == '\t') {
+    while (*s == ' ') {
         s++;
     }
     if (nd == 0u || *s != '\0') {
@@ -709,24 +955,87 @@ static uint8_t parse_i32(const char *s, int32_t *out)
     return 1;
 }
 
-static void reply_error(const char *msg_P)
+/* "e <code> <name>": the answer to every rejected line. */
+static void reject(uint8_t code)
 {
     line_t l;
+    rx_rejected++;
     ln_start(&l, 'e');
-    ln_str_P(&l, msg_P);
+    ln_u32(&l, code);
+    ln_str_P(&l, (const char *)pgm_read_word(&error_names[code - 1u]));
     tx_line(l.b, ln_end(&l));
 }
 
+static uint8_t hex_value(char c)
+{
+    if (c >= '0' && c <= '9') {
+        return (uint8_t)(c - '0');
+    }
+    if (c >= 'A' && c <= 'F') {
+        return (uint8_t)(c - 'A' + 10);
+    }
+    if (c >= 'a' && c <= 'f') {
+        return (uint8_t)(c - 'a' + 10);
+    }
+    return 0xffu;
+}
+
+static void reply_config(void)
+{
+    /* i <loop Hz> <telemetry div> <pwm top> <baud> <P_FS Pa> <P_LIMIT Pa> <P_MAX Pa>
+     *   <watchdog ms> <plaus duty 1e-4> <plaus window ms> <plaus rise Pa>
+     *   <rx timeout ms> <checksum mode> */
+    line_t l;
+    ln_start(&l, 'i');
+    ln_u32(&l, CTRL_LOOP_HZ);
+    ln_u32(&l, TELEMETRY_DIV);
+    ln_u32(&l, PWM_TOP);
+    ln_u32(&l, UART_BAUD);
+    ln_i32(&l, round_i32(XDCR_P_FS));
+    ln_i32(&l, round_i32(P_LIMIT));
+    ln_i32(&l, round_i32(S_P_MAX));
+#if CONTROLLER_WATCHDOG >= 0
+    ln_u32(&l, 16UL << CONTROLLER_WATCHDOG);   /* nominal: 2048 << n cycles of 128 kHz */
+#else
+    ln_u32(&l, 0);
+#endif
+    ln_u32(&l, (uint32_t)round_i32(PLAUS_DUTY * 1.0e4f));
+    ln_u32(&l, PLAUS_WINDOW_MS);
+    ln_i32(&l, round_i32(PLAUS_MIN_RISE));
+    ln_u32(&l, RX_LINE_TIMEOUT_MS);
+    ln_u32(&l, cks_mode);
+    tx_line(l.b, ln_end(&l));
+}
+
+/* One complete, clean line (printable ASCII only, at most CMD_MAX characters). */
 static void command(char *s)
 {
     line_t l;
     int32_t v;
-    char c = s[0];
+    char c;
+    char *star = strchr(s, '*');
+    if (star != NULL) {
+        uint8_t h = hex_value(star[1]), g = hex_value(star[2]);
+        if (h > 15u || g > 15u || star[3] != '\0'
+            || xor_sum(s, (uint8_t)(star - s)) != (uint8_t)((h << 4) | g)) {
+            reject(E_CHECKSUM);
+            return;
+        }
+        *star = '\0';
+    } else if (cks_mode) {
+        reject(E_NOCHECK);
+        return;
+    }
+    c = s[0];
     if (c == 's' || c == 'p') {
         S_REAL p;
         int st;
         if (!parse_i32(s + 1, &v)) {
-            reply_error(PSTR(" bad number"));
+            reject(E_NUMBER);
+            return;
+        }
+        if (fault_latched) {
+            reject(E_FAULT);             /* clear it first ("r") */
             return;
         }
         if (c == 's') {
@@ -763,55 +1072,148 @@ static void command(char *s)
         tx_line(l.b, ln_end(&l));
     } else if (c == 'x' && s[1] == '\0') {
         cli();
-        ctrl_on = 0;
+        ctrl_on = 0;                     /* a latched fault stays latched */
+        off_vent = 0;                    /* hold */
         sei();
         ln_start(&l, 'a');
         ln_str_P(&l, PSTR(" x"));
         tx_line(l.b, ln_end(&l));
-    } else if (c == '?' && s[1] == '\0') {
-        /* i <loop Hz> <telemetry div> <pwm top> <baud> <P_FS Pa> <P_LIMIT Pa> <P_MAX Pa> */
-        ln_start(&l, 'i');
-        ln_u32(&l, CTRL_LOOP_HZ);
-        ln_u32(&l, TELEMETRY_DIV);
-        ln_u32(&l, PWM_TOP);
-        ln_u32(&l, UART_BAUD);
-        ln_i32(&l, round_i32(XDCR_P_FS));
-        ln_i32(&l, round_i32(P_LIMIT));
-        ln_i32(&l, round_i32(S_P_MAX));
+    } else if (c == 'r' && s[1] == '\0') {
+        uint8_t was;
+        cli();
+        was = fault_latched;
+        if (fault_cond) {
+            sei();
+            reject(E_ACTIVE);            /* the cause is still there */
+            return;
+        }
+        fault_latched = 0;
+        ctrl_on = 0;                     /* cleared to off (hold): a new setpoint restarts */
+        off_vent = 0;
+        sei();
+        fault_reported = 0;
+        ln_start(&l, 'a');
+        ln_str_P(&l, PSTR(" r"));
+        ln_u32(&l, was);
         tx_line(l.b, ln_end(&l));
+    } else if (c == 'k' && (s[1] == ' ') && (s[2] == '0' || s[2] == '1') && s[3] == '\0') {
+        cks_mode = (uint8_t)(s[2] - '0');
+        ln_start(&l, 'a');
+        ln_str_P(&l, PSTR(" k"));
+        ln_u32(&l, cks_mode);
+        tx_line(l.b, ln_end(&l));
+    } else if (c == '?' && s[1] == '\0') {
+        reply_config();
     } else if (c == 'c' && s[1] == '\0') {
         summary();
     } else {
-        reply_error(PSTR(" unknown command"));
+        reject(E_COMMAND);
     }
 }
 
-static char cmd_buf[32];
-static uint8_t cmd_len, cmd_discard;
+/* The line being received: at most CMD_MAX printable characters; the first error, if
+ * any, rejects it when it ends (terminator) or times out. */
+#define CMD_MAX 31u
+static char cmd_buf[CMD_MAX + 1u];
+static uint8_t cmd_len, ln_active, ln_err;
+static uint32_t ln_t0;                   /* tick of its first byte */
 
+static void ln_fail(uint8_t code, uint32_t now)
+{
+    if (!ln_active) {
+        ln_active = 1;
+        ln_t0 = now;
+    }
+    if (!ln_err) {
+        ln_err = code;
+    }
+}
+
+static void ln_reset(void)
+{
+    cmd_len = 0;
+    ln_active = 0;
+    ln_err = 0;
+}
+
+/* Consume received bytes up to the end of one line (at most one command per call). A
+ * line ends with '\n' or '\r' (empty lines are ignored, so "\r\n" is one terminator).
+ * Rejected: a frame with a framing (or parity) error, bytes lost before a frame
+ * (overrun), a byte outside printable ASCII 0x20..0x7e, more than CMD_MAX characters,
+ * a line whose first byte is older than RX_LINE_TIMEOUT_MS. */
 static void rx_task(void)
 {
+    uint32_t now = ticks_now();
+    if (ln_active && now - ln_t0 >= RX_TIMEOUT_TICKS) {
+        reject(ln_err ? ln_err : E_TIMEOUT);
+        ln_reset();
+    }
     while (rx_tail != rx_head) {
-        char c = (char)rx_buf[rx_tail];
+        uint8_t c = rx_buf[rx_tail];
+        uint8_t st = rx_st[rx_tail];
         rx_tail = (uint8_t)((rx_tail + 1u) & (RX_SIZE - 1u));
+        if (st & _BV(DOR0)) {
+            ln_fail(E_OVERRUN, now);     /* the lost bytes belong to this line */
+        }
+        if (st & (_BV(FE0) | _BV(UPE0))) {
+            ln_fail(E_FRAMING, now);     /* the frame is garbage, even if it reads '\n' */
+            continue;
+        }
         if (c == '\n' || c == '\r') {
-            if (cmd_discard) {
-                reply_error(PSTR(" line too long"));
-            } else if (cmd_len > 0u) {
+            if (!ln_active) {
+                continue;
+            }
+            if (ln_err) {
+                reject(ln_err);
+                ln_reset();
+            } else {
                 cmd_buf[cmd_len] = '\0';
+                ln_reset();
                 command(cmd_buf);
             }
-            cmd_len = 0;
-            cmd_discard = 0;
-        } else if (cmd_len < sizeof cmd_buf - 1u) {
-            cmd_buf[cmd_len++] = c;
+            return;
+        }
+        if (!ln_active) {
+            ln_active = 1;
+            ln_t0 = now;
+        }
+        if (c < 0x20u || c > 0x7eu) {
+            ln_fail(E_BYTE, now);
+        } else if (cmd_len < CMD_MAX) {
+            cmd_buf[cmd_len++] = (char)c;
         } else {
-            cmd_discard = 1;
+            ln_fail(E_LONG, now);
         }
     }
-    if (rx_overrun) {
-        rx_overrun = 0;
-        reply_error(PSTR(" rx overrun"));
+}
+
+/* f <ms> <new fault bits> <p_meas Pa> <adc code> <names of the new bits>: once per newly
+ * latched fault (retried until the line fits in the transmit buffer). */
+static void fault_task(void)
+{
+    line_t l;
+    uint8_t lat, nw;
+    uint32_t tick;
+    uint16_t adc;
+    float p;
+    cli();
+    lat = fault_latched;
+    tick = fault_tick;
+    adc = fault_adc;
+    p = fault_p;
+    sei();
+    if (!(lat & (uint8_t)~fault_reported)) {
+        return;
+    }
+    nw = (uint8_t)(lat & (uint8_t)~fault_reported);
+    ln_start(&l, 'f');
+    ln_u32(&l, tick);
+    ln_u32(&l, nw);
+    ln_i32(&l, round_i32(p));
+    ln_u32(&l, adc);
+    ln_names(&l, nw, fault_names, 6);
+    if (tx_line(l.b, ln_end(&l))) {
+        fault_reported |= nw;
     }
 }
 
@@ -826,7 +1228,7 @@ static uint16_t duty_1e4(uint16_t hi)
 
 /* t <ms> <dl_set um> <p_set Pa> <p_meas Pa> <dl_model um> <inflate duty 1e-4>
  *   <bleed duty 1e-4> <cycles control> <cycles model> <cycles loop max> <flags>
- *   <model ticks skipped> [<plant p Pa>, PLANT_SIM only] */
+ *   <model ticks skipped> <fault> [<plant p Pa>, PLANT_SIM only] */
 static void telemetry_task(void)
 {
     line_t l;
@@ -834,7 +1236,7 @@ static void telemetry_task(void)
     work_t w;
     float pm, ps;
     uint16_t hi_in, hi_out, cc;
-    uint8_t fl;
+    uint8_t fl, fa;
 #ifdef PLANT_SIM
     float pp;
 #endif
@@ -847,6 +1249,7 @@ static void telemetry_task(void)
     hi_out = ocr_out;
     cc = cyc_ctrl;
     fl = ctrl_flags;
+    fa = fault_latched;
 #ifdef PLANT_SIM
     pp = plant_p;
 #endif
@@ -872,6 +1275,7 @@ static void telemetry_task(void)
     ln_u32(&l, cyc_loop_max);
     ln_u32(&l, fl);
     ln_u32(&l, model_skipped);
+    ln_u32(&l, fa);
 #ifdef PLANT_SIM
     ln_i32(&l, round_i32(pp));
 #endif
@@ -882,7 +1286,7 @@ static void telemetry_task(void)
     }
 }
 
-static void banner(void)
+static void banner(uint8_t cause)
 {
     line_t l;
     ln_start(&l, '#');
@@ -890,7 +1294,7 @@ static void banner(void)
     tx_line_wait(l.b, ln_end(&l));
     ln_start(&l, '#');
     ln_str_P(&l, PSTR(" t ms dl_set_um p_set_Pa p_meas_Pa dl_model_um in_1e-4 out_1e-4"
-                      " cyc_ctrl cyc_model cyc_loop_max flags skipped"));
+                      " cyc_ctrl cyc_model cyc_loop_max flags skipped fault"));
 #ifdef PLANT_SIM
     ln_str_P(&l, PSTR(" p_plant_Pa"));
 #endif
@@ -899,6 +1303,15 @@ static void banner(void)
     ln_start(&l, 'o');
     ln_u32(&l, cyc_ovh);
     ln_u32(&l, cyc_work_ovh);
+    tx_line_wait(l.b, ln_end(&l));
+    /* b <MCUSR at reset> <names of its bits>: the reset cause */
+    ln_start(&l, 'b');
+    ln_u32(&l, cause);
+    if (cause & 0x1fu) {
+        ln_names(&l, cause, reset_names, 5);
+    } else {
+        ln_str_P(&l, PSTR(" unknown"));  /* e.g. a bootloader cleared MCUSR */
+    }
     tx_line_wait(l.b, ln_end(&l));
 }
 
@@ -920,6 +1333,7 @@ static void rx_inject(const char *s, uint8_t n)
         next = (uint8_t)((rx_head + 1u) & (RX_SIZE - 1u));
         if (next != rx_tail) {
             rx_buf[rx_head] = (uint8_t)s[i];
+            rx_st[rx_head] = 0;
             rx_head = next;
         }
         sei();
@@ -929,21 +1343,22 @@ static void rx_inject(const char *s, uint8_t n)
 /* Feed the script's setpoints through the receive path; end the run. */
 static void sim_task(void)
 {
-    uint32_t tick;
-    cli();
-    tick = tick_count;
-    sei();
+    uint32_t tick = ticks_now();
     if (sim_next < sizeof sim_script / sizeof sim_script[0]) {
         uint16_t ms = pgm_read_word(&sim_script[sim_next].ms);
         if (tick >= ms) {
             line_t l;
+            uint8_t save = cks_mode;
+            cks_mode = 0;                /* a plain command line, no "*hh" */
             ln_start(&l, 's');
             ln_i32(&l, (int32_t)pgm_read_dword(&sim_script[sim_next].dl_um));
             rx_inject(l.b, ln_end(&l));
+            cks_mode = save;
             sim_next++;
         }
     }
     if (tick >= SIM_END_MS) {
+        wdt_disable();                   /* the waits below do not feed it */
         while (tx_head != tx_tail) {     /* room for the summary */
         }
         summary();
@@ -965,31 +1380,32 @@ static void sim_task(void)
 
 int main(void)
 {
+    uint8_t cause = boot_mcusr;          /* saved by boot_safe() */
     uint32_t wd_tick = 0;
     (void)wd_tick;
-    /* A watchdog reset leaves the watchdog running (at its shortest period): stop it
-     * before anything else. The C start-up before main takes a few microseconds. */
-    MCUSR = 0;
-    wdt_disable();
-    pwm_init();                          /* valves closed first */
+    pwm_init();
     uart_init();
     cycle_counter_init();
     adc_init();
+    if (cause & _BV(WDRF)) {
+        fault_latched |= FAULT_WDT;      /* the firmware hung: stay safe until "r" */
+    }
+    if (cause & _BV(BORF)) {
+        fault_latched |= FAULT_BOR;
+    }
     sei();
     work_calibrate();
-    banner();
+    banner(cause);
     tick_init();
-#if CONTROLLER_WATCHDOG
-    wdt_enable(CONTROLLER_WATCHDOG);
-#endif
     for (;;) {
         model_task();
         rx_task();
+        fault_task();
         telemetry_task();
 #ifdef PLANT_SIM
         sim_task();
 #endif
-#if CONTROLLER_WATCHDOG
+#if CONTROLLER_WATCHDOG >= 0
         if (model_tick != wd_tick) {     /* ticks advance and the main loop runs */
             wd_tick = model_tick;
             wdt_reset();
