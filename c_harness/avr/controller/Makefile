@@ -6,6 +6,8 @@
 #   make run-sim    build and run controller_sim.elf in simavr
 #   make flash      avrdude -p atmega2560 -c wiring -P $(PORT) -b 115200 -D -U flash:w:...
 #   make size       avr-size of both images
+#   make faultbench $(OUT)/faultbench_driver: the host-side fault-injection bench (libsimavr),
+#                   which runs $(OUT)/controller.elf (faultbench/faultbench.c describes it)
 #   make clean
 #
 # Variables:
@@ -15,6 +17,10 @@
 #                   objects go to $(OUT)/obj and $(OUT)/obj-sim
 #   CONFIG='-DNAME=value ...'   override constants of config.h
 #   PORT=/dev/ttyACM0           serial port for make flash
+#   HOSTCC=gcc, SIMAVR_CFLAGS, SIMAVR_LIBS   the bench's compiler and libsimavr (Debian:
+#                   libsimavr-dev; its simavr.pc needs libelf.pc, which only libelf-dev
+#                   ships, so without it the default below is used: the shared library
+#                   links libelf itself)
 
 SCENE    ?= mpam60
 SCENE_UC ?= $(shell echo '$(SCENE)' | tr '[:lower:]' '[:upper:]')
@@ -46,7 +52,13 @@ ELF      := $(OUT)/controller.elf
 SIM_ELF  := $(OUT)/controller_sim.elf
 DEPS     := $(SRC_DIR)/controller.c $(SRC_DIR)/config.h $(GEN)/$(SCENE).h $(SRC_DIR)/Makefile
 
-.PHONY: all hex sim run-sim flash size clean
+HOSTCC   ?= gcc
+SIMAVR_CFLAGS ?= $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
+SIMAVR_LIBS   ?= $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr)
+BENCH    := $(OUT)/faultbench_driver
+BENCH_SRC := $(SRC_DIR)/faultbench/faultbench.c
+
+.PHONY: all hex sim run-sim flash size clean faultbench
 all: hex sim
 hex: $(HEX)
 sim: $(SIM_ELF)
@@ -79,6 +91,11 @@ $(HEX): $(ELF)
 	$(OBJCOPY) -O ihex -R .eeprom $< $@
 	$(SIZE) $<
 
+faultbench: $(BENCH) $(ELF)
+$(BENCH): $(BENCH_SRC) $(SRC_DIR)/Makefile
+	@mkdir -p $(OUT)
+	$(HOSTCC) -std=gnu99 -O2 -Wall -Wextra -Werror $(SIMAVR_CFLAGS) -o $@ $(BENCH_SRC) $(SIMAVR_LIBS) -lm
+
 run-sim: $(SIM_ELF)
 	$(SIMAVR) -m $(MCU) -f $(subst UL,,$(F_CPU)) $<
 
@@ -89,4 +106,4 @@ size: $(ELF) $(SIM_ELF)
 	$(SIZE) $^
 
 clean:
-	rm -rf $(OBJ) $(OBJ_SIM) $(HEX) $(ELF) $(SIM_ELF)
+	rm -rf $(OBJ) $(OBJ_SIM) $(HEX) $(ELF) $(SIM_ELF) $(BENCH)
