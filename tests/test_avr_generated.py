@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpam_codegen.spec import contract
 from mpam_codegen.reports import avr as avr_report
 
 from mpam_codegen.pipeline import build
@@ -384,6 +385,9 @@ def test_budget_catches_a_table_in_ram(tmp_path):
         '#include "big.h"\nstatic const float t[20] = {' + ", ".join(f"{i}.5f" for i in range(20)) + "};\n"
         "int big_forward(big_real p_i, big_state *out)\n"
         "{ out->dl = t[(unsigned char)p_i % 20u] * p_i; out->stage = 0; return 0; }\n")
+    (gen / "big.json").write_text(contract.manifest_text(
+        {"manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": "big", "fields": ["dl"],
+         "inverse": False, "real": "float"}))
     fp = verify_avr.model_footprint("big", gen, tmp_path / "avr")
     assert fp["ram_bytes"] >= 80 > RAM_BUDGET
 

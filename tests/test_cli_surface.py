@@ -304,7 +304,7 @@ def fresh(tmp_path_factory) -> dict[str, bytes]:
     d = tmp_path_factory.mktemp("fresh")
     r = cli("build", "--quiet", "--scene", "mpam60", "--out", d)
     assert r.returncode == 0 and r.stderr == "", r.stderr
-    return {n: (d / n).read_bytes() for n in ("mpam60.h", "mpam60.c")}
+    return {n: (d / n).read_bytes() for n in ("mpam60.h", "mpam60.c", "mpam60.json")}
 
 
 def test_out_is_a_file(tmp_path):
@@ -322,7 +322,7 @@ def test_build_replaces_the_previous_pair(tmp_path, fresh):
     (out / "mpam60.c").write_bytes(PREV_C)
     r = cli("build", "--quiet", "--scene", "mpam60", "--out", out, preexec_fn=lambda: os.umask(0o022))
     assert r.returncode == 0 and r.stderr == "", r.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["mpam60.c", "mpam60.h"]  # no temporaries left
+    assert sorted(p.name for p in out.iterdir()) == ["mpam60.c", "mpam60.h", "mpam60.json"]  # no temporaries left
     for n, data in fresh.items():
         assert (out / n).read_bytes() == data
         assert stat.S_IMODE((out / n).stat().st_mode) == 0o644  # not mkstemp's 0600

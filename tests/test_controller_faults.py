@@ -41,7 +41,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import pytest
 
-from mpam_codegen import verify_avr as va
+from mpam_codegen.targets import avr as va
 
 ROOT = Path(__file__).resolve().parents[1]
 CTRL_DIR = ROOT / "c_harness" / "avr" / "controller"

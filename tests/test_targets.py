@@ -334,6 +334,9 @@ def _toy(tmp_path: Path) -> Path:
     gen.mkdir()
     (gen / "t.h").write_text(TOY_H)
     (gen / "t.c").write_text(TOY_C)
+    (gen / "t.json").write_text(contract.manifest_text(  # what a build would record beside the pair
+        {"manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": "t", "fields": ["dl"],
+         "inverse": False, "real": "float"}))
     return gen
 
 
