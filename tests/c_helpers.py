@@ -30,12 +30,12 @@ from mpam_codegen.check import accuracy
 
 from mpam_codegen.pipeline import build
 
-from mpam_codegen.physics import reference
+from mpam_codegen.physics import lookup
 
 from mpam_codegen import targets
 from mpam_codegen.targets import host as vh
 from mpam_codegen.physics.model import Model
-from mpam_codegen.spec import FIELDS, Scene, load, shipped
+from mpam_codegen.spec import Scene, load, shipped
 from mpam_codegen.spec.contract import STATUS  # noqa: F401  (H.STATUS in the tests)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -180,31 +180,8 @@ def built(scene: Scene, factory, compile: bool = True) -> Built:
 
 # --------------------------------------------------------------------------- reference
 def reference_at(scene: Scene, p: np.ndarray) -> dict[str, np.ndarray]:
-    """The mpmath reference at ``p`` (same order).
-
-    Workaround for a known reference bug (strict xfail
-    tests/test_model_reference.py::test_reference_solves_p_zero_when_gap_is_zero):
-    with gap = 0 (P_c = 0) its Newton never stops at P = 0, nor at the tiny
-    pressures its continuation walks through when the grid holds P_c + 1 ulp.
-    There, pressures below 1e-3 Pa are solved one by one, P = 0 as 5e-324 (every
-    output differs from its P = 0 value by O(1e-323), far below double resolution).
-    """
-    p = np.asarray(p, float)
-    m = model_of(scene)
-    if not (m.has_contact and m.const.P_c == 0.0):
-        return reference.forward(scene.actuator, p)
-    tiny = p < 1e-3
-    out = {k: np.empty(p.shape) for k in FIELDS}
-    out["stage"] = np.empty(p.shape, np.int8)
-    if (~tiny).any():
-        r = reference.forward(scene.actuator, p[~tiny])
-        for k in out:
-            out[k][~tiny] = r[k]
-    for i in np.nonzero(tiny)[0]:
-        r = reference.forward(scene.actuator, [max(float(p[i]), 5e-324)])
-        for k in out:
-            out[k][i] = r[k][0]
-    return out
+    """The mpmath reference at ``p`` (same order): the package's one lookup (physics/lookup.py)."""
+    return lookup.reference_at(model_of(scene), np.asarray(p, float))
 
 
 errors = accuracy.errors
