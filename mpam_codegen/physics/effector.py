@@ -29,22 +29,20 @@ mpmath reference.  The C is emitted by :mod:`mpam_codegen.emit.effector`.
 """
 from __future__ import annotations
 
+import hashlib
 import math
-import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Mapping
+from typing import Mapping
 
 import casadi as ca
 import mpmath as mp
 import numpy as np
 
-from ..spec.effector import DEFAULT_PHASES, EffectorOutputs, EffectorScene  # noqa: F401
-from ..spec.scene import SceneError, _fmt
 from mpam_codegen.physics import reference
 from mpam_codegen.physics.model import Model, round_up
-import hashlib
-from mpam_codegen.physics.model import round_up
+from mpam_codegen.spec.effector import EffectorOutputs, EffectorScene, is_effector_data  # noqa: F401  (re-exported)
+from mpam_codegen.spec.scene import SceneError, _fmt
 
 #: the tip may not turn by 2 pi or more (the backbone would wind over itself)
 THETA_BOUND = 2 * math.pi

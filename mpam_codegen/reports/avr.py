@@ -38,6 +38,7 @@ from mpam_codegen.spec.contract import STATUS
 from mpam_codegen.targets import avr as verify_avr
 from mpam_codegen.targets import runner
 from mpam_codegen.check.accuracy import pressure_grid
+from mpam_codegen.physics.lookup import reference_at
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import contract
 from mpam_codegen.spec import Scene, SceneError
@@ -50,7 +51,6 @@ __all__ = [
     "DEFAULT_INVERSE",
     "bad_forward_inputs",
     "bad_inverse_inputs",
-    "reference_at",
     "measure",
     "toolchain_versions",
     "float_scenes",
@@ -114,7 +114,6 @@ def bad_inverse_inputs(dl_min: float, dl_max: float) -> list[tuple[str, float]]:
             ("below DL_MIN", dl_min - 0.5 * span), ("above DL_MAX", dl_max + 0.5 * span)]
 
 
-from mpam_codegen.physics.lookup import TINY, _branch_ladder, reference_at  # noqa: E402,F401  (re-exported)
 
 
 

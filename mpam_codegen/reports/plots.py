@@ -17,10 +17,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mpam_codegen.physics.model import Model
+
+if TYPE_CHECKING:  # the optional dependency, for the annotations only
+    from matplotlib.figure import Figure
 from mpam_codegen.reports.model_doc import figure_names
 from mpam_codegen.spec import Scene, SceneError
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any, Mapping
 
 FIELDS = ("dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp")

@@ -26,7 +26,6 @@ controller will ask (the C clamps to the range).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
