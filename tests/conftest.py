@@ -49,25 +49,8 @@ def grid(m: Model, p_lo: float, p_hi: float, n: int, extra=()) -> np.ndarray:
     return g
 
 
-def branch_ladder(m: Model, p_top: float, n: int = 60) -> np.ndarray:
-    """Pressures spread evenly in log(1 - u) along the contact branch, up to ``p_top``.
-
-    beta = beta_c + u (beta_lock - beta_c); the pressure of each u comes from the
-    model's explicit inverse.  They cover the contact branch evenly in beta, also
-    where P_c is high (thick wall) or P_o rises steeply near the lock, where a
-    grid even in pressure puts few points.
-    """
-    c, a = m.const, m.act
-    if not m.has_contact or p_top <= c.P_c:
-        return np.array([])
-    u_top = float((m.forward([p_top])["beta"][0] - c.beta_c) / c.delta_beta)
-    if not 0 < u_top < 1:
-        return np.array([])
-    u = -np.expm1(np.linspace(0.0, 1.0, n)[1:] * math.log1p(-u_top))
-    b = c.beta_c + u * c.delta_beta
-    dl = a.l0 * (a.k1 * np.cos(b) / c.cos_alpha - 1 + a.k2 / a.l0)
-    p = m.inverse(dl)
-    return p[np.isfinite(p) & (p > c.P_c) & (p <= p_top)]
+#: contact pressures spread evenly in log(1 - u) along the branch: the package's own (physics/lookup.py)
+branch_ladder = lookup.branch_ladder
 
 
 def reference_at(m: Model, p: np.ndarray) -> dict[str, np.ndarray]:

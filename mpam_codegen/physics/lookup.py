@@ -12,7 +12,7 @@ import numpy as np
 from mpam_codegen.physics import reference
 from mpam_codegen.physics.model import Model
 
-def _branch_ladder(model: Model, p_top: float, n: int = 60) -> np.ndarray:
+def branch_ladder(model: Model, p_top: float, n: int = 60) -> np.ndarray:
     """Contact pressures spread evenly in log(1 - u) up to p_top (u: position on the branch).
 
     Fed to the reference together with the test pressures, they keep its continuation
@@ -40,7 +40,7 @@ def reference_at(model: Model, p: Sequence[float]) -> dict[str, np.ndarray]:
       test_reference_solves_p_zero_when_gap_is_zero); every p < TINY is given the reference
       at 5e-324, solved alone.  The outputs differ from their P = 0 values by O(p) (relative
       ~1e-26 at most), far below float resolution.
-    * a contact ladder is solved along (see :func:`_branch_ladder`) and dropped.
+    * a contact ladder is solved along (see :func:`branch_ladder`) and dropped.
     """
     p = np.asarray(p, float)
     tiny = np.zeros(p.shape, bool)
@@ -54,7 +54,7 @@ def reference_at(model: Model, p: Sequence[float]) -> dict[str, np.ndarray]:
         for k in out:
             out[k][tiny] = r0[k][0]
     if len(q):
-        ladder = _branch_ladder(model, float(q.max()))
+        ladder = branch_ladder(model, float(q.max()))
         ladder = ladder[~np.isin(ladder, q) & (ladder >= TINY)]
         r = reference.forward(model.act, np.concatenate([q, ladder]))
         for k in out:
