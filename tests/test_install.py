@@ -56,7 +56,11 @@ def installed(tmp_path_factory):
     """(venv python, a PATH with only Python and the host C compiler) after installing the wheel."""
     tmp = tmp_path_factory.mktemp("install")
     dist = tmp / "dist"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", dist, ROOT])
+    # built from a copy of the sources, so the checkout gets no build/ or egg-info/ of setuptools'
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "__pycache__", "build", "*.egg-info",
+                                                             ".pytest_cache", ".hypothesis"))
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", dist, src])
     wheels = list(dist.glob("mpam_codegen-*.whl"))
     assert len(wheels) == 1, wheels
     venv = tmp / "venv"
