@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpam_codegen.targets import avr as verify_avr
 from mpam_codegen.check import accuracy
 
 from mpam_codegen.pipeline import build
@@ -530,3 +531,12 @@ def start_session(session, factory) -> None:
             built(variant(*key), factory)
         except Exception:  # noqa: BLE001 - the test using it emits again and reports the error
             _BUILT.pop(variant(*key).name, None)
+
+
+def require_avr():
+    """The AVR toolchain, or FAIL the calling test with its one-line install hint (never skip)."""
+    try:
+        return verify_avr.check_toolchain()
+    except verify_avr.AvrToolchainMissing as exc:
+        msg = str(exc)
+    pytest.fail(msg, pytrace=False)  # names apt-get install gcc-avr avr-libc simavr

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import c_helpers as H
+
 from mpam_codegen.spec import contract
 from mpam_codegen.check import accuracy
 
@@ -42,13 +44,7 @@ UNSEEN = {
 }
 
 
-def _need_avr() -> None:
-    try:
-        verify_avr.check_toolchain()
-        return
-    except verify_avr.AvrToolchainMissing as exc:
-        msg = str(exc)
-    pytest.fail(msg, pytrace=False)  # one line, naming apt-get install gcc-avr avr-libc simavr
+_need_avr = H.require_avr
 
 
 def _avr_run(sc, gen_dir: Path, work: Path):

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import c_helpers as H
+
 from mpam_codegen.spec import contract
 from mpam_codegen.reports import avr as avr_report
 
@@ -90,11 +92,7 @@ IDS = [f"{c}-{t}" for c, t in PAIRS]
 GRID_OVERRIDE = {("alpha_lock_minus_1e-4", "generic"): 48, ("alpha_lock_plus_1e-4", "generic"): 48}
 
 
-def _fail_without_toolchain() -> None:
-    try:
-        verify_avr.check_toolchain()
-    except verify_avr.AvrToolchainMissing as exc:
-        pytest.fail(str(exc), pytrace=False)
+_fail_without_toolchain = H.require_avr
 
 
 @pytest.fixture(scope="session")

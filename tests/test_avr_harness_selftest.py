@@ -12,6 +12,8 @@ import math
 import numpy as np
 import pytest
 
+import c_helpers as H
+
 from mpam_codegen.spec import contract
 from mpam_codegen.targets import avr as va
 
@@ -102,13 +104,7 @@ F = np.float32
 P_MIN, P_MAX = F(0.0), F(6.0e5)
 
 
-def require_toolchain():
-    """A missing toolchain must FAIL the test (with the install hint), never skip it."""
-    try:
-        return va.check_toolchain()
-    except va.AvrToolchainMissing as exc:
-        msg = str(exc)
-    pytest.fail(msg, pytrace=False)
+require_toolchain = H.require_avr
 
 
 #: what the build would record in each toy's manifest (the drivers read a build's facts from there)

@@ -26,6 +26,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
+import c_helpers as H
+
 from mpam_codegen import spec as scene
 from mpam_codegen.check import accuracy
 from mpam_codegen.check import cost as cost_model
@@ -57,13 +59,7 @@ def _scenes() -> dict:
 SCENES = _scenes()
 
 
-def _need_avr() -> None:
-    try:
-        verify_avr.check_toolchain()
-        return
-    except verify_avr.AvrToolchainMissing as exc:
-        msg = str(exc)
-    pytest.fail(msg, pytrace=False)  # one line, naming apt-get install gcc-avr avr-libc simavr
+_need_avr = H.require_avr
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,8 @@ from mpam_codegen.emit.actuator import files
 _TMP_PREFIX = ".mpam_codegen."
 
 
-def _umask() -> int:
+def umask() -> int:
+    """The process's umask (read without changing it for longer than the call)."""
     old = os.umask(0o022)
     os.umask(old)
     return old
@@ -73,7 +74,7 @@ def write_files(out_dir: Path, files: Iterable[tuple[str, str]]) -> list[Path]:
     """Write ``(file name, text)`` pairs into ``out_dir`` all or nothing; the paths written."""
     out_dir = output_folder(out_dir)
     files = list(files)
-    mode = 0o666 & ~_umask()
+    mode = 0o666 & ~umask()
     tmps: list[tuple[Path, Path]] = []      # (temporary, destination)
     backups: list[tuple[Path, Path]] = []   # (hard link to the old file, destination)
     done: list[Path] = []                   # destinations already renamed over
@@ -128,15 +129,20 @@ def write_files(out_dir: Path, files: Iterable[tuple[str, str]]) -> list[Path]:
             os.unlink(bak)
         except OSError:
             pass
-    try:  # the renames themselves durable
-        dfd = os.open(out_dir, os.O_RDONLY)
+    fsync_dir(out_dir)  # the renames themselves durable
+    return [dst for _, dst in tmps]
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make the renames in ``folder`` durable (best effort: some file systems refuse)."""
+    try:
+        dfd = os.open(folder, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
     except OSError:
         pass
-    return [dst for _, dst in tmps]
 
 
 def write_pair(em, out_dir: Path) -> list[Path]:
@@ -145,4 +151,4 @@ def write_pair(em, out_dir: Path) -> list[Path]:
     return write_files(out_dir, files(em))
 
 
-__all__ = ["output_folder", "write_files", "write_pair"]
+__all__ = ["output_folder", "write_files", "write_pair", "fsync_dir", "umask"]

@@ -24,7 +24,7 @@ from pathlib import Path
 from mpam_codegen.emit import library
 from mpam_codegen.emit.actuator import files as actuator_files
 from mpam_codegen.pipeline import actuator
-from mpam_codegen.pipeline.files import output_folder, write_files
+from mpam_codegen.pipeline.files import fsync_dir, output_folder, umask, write_files
 from mpam_codegen.spec import EffectorScene, SceneError, load
 
 _TMP = ".mpam_codegen."
@@ -78,7 +78,7 @@ def write_tree(lib_dir: Path, files: list[tuple[str, str]]) -> Path:
             groups.setdefault(sub, []).append((fname, text))
         for sub, items in groups.items():
             write_files(stage / sub if sub else stage, items)
-        mode = 0o777 & ~_umask()
+        mode = 0o777 & ~umask()
         for d in [stage, *(p for p in stage.rglob("*") if p.is_dir())]:
             os.chmod(d, mode)
         if lib_dir.exists():
@@ -96,21 +96,8 @@ def write_tree(lib_dir: Path, files: list[tuple[str, str]]) -> Path:
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    try:
-        dfd = os.open(parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    fsync_dir(parent)
     return lib_dir
-
-
-def _umask() -> int:
-    old = os.umask(0o022)
-    os.umask(old)
-    return old
 
 
 def stale_files(lib_dir: Path, files: list[tuple[str, str]]) -> list[str]:
