@@ -31,7 +31,7 @@ from mpam_codegen.pipeline import effector as eb
 from mpam_codegen.check import effector as ev
 
 from mpam_codegen.targets import avr as verify_avr
-from mpam_codegen.spec import Scene, SceneError, contract, load, shipped
+from mpam_codegen.spec import DEFAULT_PHASES, Scene, SceneError, contract, load, shipped
 
 ROOT = Path(__file__).resolve().parent.parent
 GENERATED = ROOT / "generated"
@@ -117,7 +117,7 @@ def test_shipped_eff3_loads(eff3):
 
 def test_defaults_and_actuators_array(tmp_path):
     e = load(_toml(tmp_path / "a.toml", BASE))
-    assert e.phases_deg == ef.DEFAULT_PHASES and e.outputs.jacobian and e.outputs.inverse
+    assert e.phases_deg == DEFAULT_PHASES and e.outputs.jacobian and e.outputs.inverse
     text = BASE.replace("[actuator]\n" + ACT, "") + "".join(
         f"[[actuators]]\n{ACT.replace('l0 = 45e-3', f'l0 = {l0}')}" for l0 in ("45e-3", "45e-3", "40e-3"))
     e = load(_toml(tmp_path / "b.toml", text))
