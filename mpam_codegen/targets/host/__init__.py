@@ -60,6 +60,10 @@ __all__ = [
     "run_forward",
     "run_inverse",
     "as_arrays",
+    "build_sweep",
+    "run_sweep",
+    "build_contract",
+    "SANITIZE_FLOAT",
 ]
 
 #: Directory holding ``harness.c`` and ``bench.c``.
@@ -79,7 +83,7 @@ TARGET = Target(
     ldflags=(),
     ldlibs=("-lm",),
     folder=HARNESS_DIR,
-    harness=("harness.c", "bench.c"),
+    harness=("harness.c", "bench.c", "sweep.c", "contract.c"),
     runner="native",
     reals=("float", "double"),
     tools=("gcc",),
@@ -260,11 +264,81 @@ def build_bench(scene_name: str, gen_dir: Path, out_dir: Path, *, timeout: float
     return exe
 
 
+def build_sweep(scene_name: str, gen_dir: Path, ref_name: str, ref_dir: Path, out_dir: Path, *,
+                timeout: float = 300.0) -> Path:
+    """Compile ``targets/host/sweep.c`` against a float scene and its double reference build.
+
+    ``gen_dir/<scene_name>.{h,c}`` and ``ref_dir/<ref_name>.{h,c}`` are linked into one
+    executable ``out_dir/sweep_<scene_name>`` (every internal symbol of a generated .c is
+    static), with the flags of :data:`TARGET` (gcc -O2, the strict warnings).
+    """
+    header, source = _sources(scene_name, gen_dir)
+    rheader, rsource = _sources(ref_name, ref_dir)
+    exe = Path(out_dir).resolve() / f"sweep_{scene_name}"
+    exe.parent.mkdir(parents=True, exist_ok=True)
+    exe.unlink(missing_ok=True)
+    t = TARGET
+    args = [*t.flags(), f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}", f"-DREF={ref_name}",
+            f"-DREF_UC={ref_name.upper()}", "-include", str(header), "-include", str(rheader), "-o", str(exe),
+            str(t.folder / "sweep.c"), str(source), str(rsource), *t.ldflags, *t.ldlibs]
+    what = f"building the exhaustive sweep for scene {scene_name!r}"
+    try:
+        log = compile_c(t, args, what, timeout=timeout, error=HarnessError)
+    except runner.Timeout as exc:
+        raise HarnessError(f"{what}: {exc}", exc.stdout + exc.stderr) from None
+    if not exe.is_file():
+        raise HarnessError(f"{what}: {exe} was not written", log)
+    return exe
+
+
+#: The sanitized build of the contract checks: ASan, UBSan and UBSan's float checks (off by default).
+SANITIZE_FLOAT = ("-fsanitize=address,undefined,float-divide-by-zero,float-cast-overflow",
+                  "-fno-sanitize-recover=all", "-g")
+
+
+def build_contract(scene_name: str, gen_dir: Path, out_dir: Path, flags: Sequence[str], tag: str, *,
+                   kind: str = "actuator", timeout: float = 300.0) -> Path:
+    """Compile ``targets/host/contract.c`` against a scene with the caller's flags (``-O0`` ... ``-ffast-math``).
+
+    The executable is ``out_dir/contract_<scene_name>_<tag>``; the flags are ``-std=c99``, the strict
+    warnings of :data:`TARGET` and ``flags`` (code generation, sanitizers), for the harness and the
+    scene alike, as a user's build would compile the scene.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, not {kind!r}")
+    if not re.fullmatch(r"[A-Za-z0-9_]+", tag):
+        raise ValueError(f"tag {tag!r}: letters, digits and _ only")
+    header, source = _sources(scene_name, gen_dir)
+    exe = Path(out_dir).resolve() / f"contract_{scene_name}_{tag}"
+    exe.parent.mkdir(parents=True, exist_ok=True)
+    exe.unlink(missing_ok=True)
+    t = TARGET
+    args = ["-std=c99", *t.strict, *flags, *KINDS[kind][1], f"-DSCENE={scene_name}",
+            f"-DSCENE_UC={scene_name.upper()}", "-include", str(header), "-o", str(exe),
+            str(t.folder / "contract.c"), str(source), *t.ldflags, *t.ldlibs]
+    what = f"building the contract harness for scene {scene_name!r} with {' '.join(flags)}"
+    try:
+        log = compile_c(t, args, what, timeout=timeout, error=HarnessError)
+    except runner.Timeout as exc:
+        raise HarnessError(f"{what}: {exc}", exc.stdout + exc.stderr) from None
+    if not exe.is_file():
+        raise HarnessError(f"{what}: {exe} was not written", log)
+    return exe
+
+
+def run_sweep(exe: Path, args: Sequence[str], *, timeout: float = 3600.0) -> List[List[str]]:
+    """Run one chunk of the sweep (``sweep.c``'s usage); return its records, split into words."""
+    lines = run_lines(exe, "", timeout=timeout, stdin=False, args=args)
+    if not lines or lines[-1] != "end":
+        raise HarnessError(f"{exe} {' '.join(args)}: output does not end with 'end': {lines[-3:]!r}")
+    return [ln.split() for ln in lines[:-1]]
+
+
 # --------------------------------------------------------------------------- #
 # running
 # --------------------------------------------------------------------------- #
 def run_lines(exe: Path, text: str, *, timeout: float = DEFAULT_TIMEOUT,
-              sanitizer: Optional[bool] = None) -> List[str]:
+              sanitizer: Optional[bool] = None, stdin: bool = True, args: Sequence[str] = ()) -> List[str]:
     """Feed ``text`` to a harness executable; return its stdout lines.
 
     Runs through :func:`mpam_codegen.targets.runner.run`; the sanitizer settings are set
@@ -276,7 +350,8 @@ def run_lines(exe: Path, text: str, *, timeout: float = DEFAULT_TIMEOUT,
         raise HarnessError(f"harness executable {exe} does not exist")
     san = exe.name.endswith("_san") if sanitizer is None else sanitizer
     try:
-        res = runner.run(TARGET.run_command(exe), input=text, timeout=timeout, sanitizer=san)
+        res = runner.run([*TARGET.run_command(exe), *args], input=text if stdin else None, timeout=timeout,
+                         sanitizer=san)
     except runner.Timeout as exc:
         raise HarnessError(
             f"{exc}\n--- stdout (tail) ---\n{exc.stdout[-2000:]}\n--- stderr (tail) ---\n{exc.stderr[-4000:]}"

@@ -1,0 +1,372 @@
+"""Every float, not a grid: the emitted C of a float actuator scene swept input by input (docs/verify.md).
+
+The float build ``<name>`` and a double ``newton`` build of the same actuator, ``<name>_dref``
+(every field, an inverse), are linked into one executable (``targets/host/sweep.c``).  The
+reference build is first checked against the mpmath reference on the scene's grid
+(:func:`mpam_codegen.physics.lookup.reference_at`, at most :data:`REF_TOL`).  Then, for every
+float pressure in ``[P_MIN, P_MAX]`` (``stride = 1``; a sampled sweep takes every stride-th
+one), split across ``os.cpu_count()`` worker processes started through the runner:
+
+* per field, max |y - y_ref| / max |y_ref| (the normalized error of MODEL.md section 9, over
+  every float instead of a grid);
+* monotonicity of dl and beta over every pair of consecutive floats (count, worst in ulp);
+* the round trip ``inverse(forward(p).dl)`` (status OK, and the forward of the pressure it
+  returns lands within the scene's budget of dl);
+* the emitted forward's own dl extremes (DL_MIN, DL_MAX must be those);
+* and, over every float displacement in ``[DL_MIN, DL_MAX]``, the inverse's status and its
+  monotonicity.
+
+Results are cached (``~/.cache/mpam_codegen/sweep``) under a hash of the pair's code (comments
+stripped: the header's own error block does not change the code), the reference pair, the
+sweep's C, the compiler's version and the sweep's parameters: the build and ``verify`` share a
+result when they sweep the same code.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mpam_codegen.check.accuracy import errors as field_errors
+from mpam_codegen.check.accuracy import pressure_grid
+from mpam_codegen.emit.actuator import emit_scene, write
+from mpam_codegen.physics.lookup import reference_at
+from mpam_codegen.physics.model import Model
+from mpam_codegen.spec import FIELDS, Scene
+from mpam_codegen.targets import host, runner
+from mpam_codegen.tiers import make_tier
+
+#: The double reference build must agree with the mpmath reference to this (normalized, every field).
+REF_TOL = 1e-12
+#: Chunks per worker (smaller chunks: better balance and more frequent progress).
+CHUNKS_PER_WORKER = 6
+#: Seconds between progress lines.
+PROGRESS_EVERY = 10.0
+#: Bump when the meaning of a cached result changes.
+SWEEP_VERSION = 1
+
+
+def _cache_dir() -> Path | None:
+    d = os.environ.get("MPAM_CODEGEN_CACHE", str(Path.home() / ".cache" / "mpam_codegen"))
+    return None if d in ("", "0", "off") else Path(d) / "sweep"
+
+
+# ----------------------------------------------------------------------------- float keys
+def key(x: float) -> int:
+    """Order key of a float32 (``sweep.c`` key()): integers in the order of the reals."""
+    b = int(np.array([x], dtype=np.float32).view(np.uint32)[0])
+    return -(b & 0x7FFFFFFF) if b & 0x80000000 else b
+
+
+def from_key(k: int) -> float:
+    b = k if k >= 0 else ((-k) | 0x80000000)
+    return float(np.array([b], dtype=np.uint32).view(np.float32)[0])
+
+
+def _hexf(tok: str) -> float:
+    return float.fromhex(tok)
+
+
+# ----------------------------------------------------------------------------- results
+@dataclass
+class SweepResult:
+    """What one sweep found (normalized errors; counts over the inputs swept)."""
+
+    scene: str
+    stride: int
+    n: int  # pressures evaluated
+    p_lo: float
+    p_hi: float
+    errors: dict  # field -> normalized error (max |y - y_ref| / max |y_ref|)
+    error_at: dict  # field -> the pressure of the max
+    ref_max: dict  # field -> max |y_ref|
+    mono: dict  # field -> [violations, worst ulp, pressure at worst]
+    status_bad: int = 0
+    nonfinite: int = 0
+    stage_mismatch: int = 0
+    rt: dict | None = None  # {"not_ok", "over", "max", "at"} (max normalized by max |dl_ref|)
+    dl_range: list | None = None  # [min dl, p at min, max dl, p at max] of the emitted forward
+    inv: dict | None = None  # {"n", "not_ok", "nonfinite", "viol", "worst", "at", "lo", "hi"}
+    ref_errors: dict = field(default_factory=dict)  # the reference build against mpmath, on the grid
+    ref_grid: int = 0
+    workers: int = 1
+    seconds: float = 0.0
+    cached: bool = False
+
+    @property
+    def exhaustive(self) -> bool:
+        return self.stride == 1
+
+    @property
+    def ref_error(self) -> float:
+        return max(self.ref_errors.values()) if self.ref_errors else 0.0
+
+    def bound(self, f: str) -> float:
+        """A bound of field f's normalized error against the exact solution over the inputs swept:
+        the sweep's max against the double build plus that build's own (grid-measured) error."""
+        return self.errors[f] + self.ref_errors.get(f, 0.0)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d.pop("cached")
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, text: str) -> "SweepResult":
+        return cls(**json.loads(text))
+
+
+def reference_scene(scene: Scene) -> Scene:
+    """The double ``newton`` build of the same actuator: every field, an inverse, on the host."""
+    sc = scene.changed("outputs", fields=list(FIELDS), inverse=True)
+    sc = sc.changed("target", real="double", tier="newton", mcu="host")
+    return sc.changed(name=f"{scene.name}_dref")
+
+
+def build_reference(scene: Scene, model: Model, work: Path, log=print) -> tuple[Path, dict, int]:
+    """Emit the reference build into ``work/ref``, check it against mpmath on the scene's grid.
+
+    Returns (its folder, its normalized error per field, grid size); raises RuntimeError if a
+    field is above :data:`REF_TOL`.
+    """
+    rs = reference_scene(scene)
+    em = emit_scene(rs, model, make_tier(rs, model))
+    gen = work / "ref"
+    write(em, gen)
+    exe = host.build_harness(rs.name, gen, work / "ref_build")
+    p = pressure_grid(scene, model)  # the float scene's grid: the reference solves it once for both
+    rows = host.as_arrays(host.run_forward(exe, p))
+    errs = field_errors(rows, reference_at(model, p), FIELDS)
+    worst = max(errs, key=errs.get)
+    if errs[worst] > REF_TOL:
+        raise RuntimeError(f"{rs.name}: the double reference build is {errs[worst]:.2g} off the mpmath reference "
+                           f"on {worst} (> {REF_TOL:g}): it cannot check a float build")
+    log(f"[{scene.name}] reference build {rs.name} (double newton) checked against mpmath: max {errs[worst]:.2g} "
+        f"on {len(p):,} pressures")
+    return gen, errs, len(p)
+
+
+def _strip_comments(text: str) -> str:
+    return re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+
+
+def _macro(header: str, name: str) -> float | None:
+    m = re.search(r"^#define\s+" + re.escape(name) + r"\s+([-+0-9.eExXpPa-fA-F]+?)[fF]?\s*(/\*.*)?$", header,
+                  flags=re.M)
+    if m is None:
+        return None
+    lit = m.group(1)
+    return float.fromhex(lit) if "x" in lit.lower() else float(lit)
+
+
+def _compiler() -> str:
+    try:
+        r = runner.run([host.TARGET.cc, "--version"], timeout=20)
+        return (r.stdout or "").splitlines()[0] if r.stdout else ""
+    except (runner.ToolMissing, runner.Timeout):
+        return "missing"
+
+
+def _cache_key(scene: Scene, gen_dir: Path, stride: int, rt_budget: float) -> str:
+    h = hashlib.sha256()
+    name = scene.name
+    for suffix in (".h", ".c"):
+        h.update(_strip_comments((Path(gen_dir) / f"{name}{suffix}").read_text()).encode())
+    h.update((host.TARGET.folder / "sweep.c").read_bytes())
+    h.update(repr(sorted(reference_scene(scene).to_dict().items())).encode())
+    h.update(Path(__file__).read_bytes())
+    # the reference build's code comes from the package's emitter and tiers: their sources
+    pkg = Path(__file__).resolve().parents[1]
+    for sub in ("emit", "tiers", "physics"):
+        for p in sorted((pkg / sub).rglob("*")):
+            if p.is_file() and p.suffix in (".py", ".in", ".j2", ".c", ".h"):
+                h.update(p.name.encode())
+                h.update(p.read_bytes())
+    h.update(f"{SWEEP_VERSION}|{stride}|{rt_budget!r}|{' '.join(host.TARGET.flags())}|{_compiler()}".encode())
+    return h.hexdigest()[:32]
+
+
+def _chunks(lo: int, hi: int, parts: int, stride: int) -> list[tuple[int, int]]:
+    """[lo, hi] cut into abutting (k_lo, k_hi) pieces on the stride's lattice (each k_lo = previous k_hi)."""
+    steps = (hi - lo) // stride
+    parts = max(1, min(parts, steps))
+    edges = [lo + (steps * i // parts) * stride for i in range(parts)] + [hi]
+    return [(edges[i], edges[i + 1]) for i in range(parts) if edges[i + 1] > edges[i]] or [(lo, hi)]
+
+
+def _run_pool(exe: Path, jobs: list[tuple[str, list[str], int]], workers: int, log, label: str, total: int):
+    """Run the chunks on ``workers`` threads (each waits on one process); results in job order."""
+    out: list = [None] * len(jobs)
+    done_n, t0, last = 0, time.monotonic(), time.monotonic()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futs = {pool.submit(host.run_sweep, exe, args, timeout=7200.0): i for i, (_, args, _) in enumerate(jobs)}
+        for fut in as_completed(futs):
+            i = futs[fut]
+            out[i] = fut.result()
+            done_n += jobs[i][2]
+            now = time.monotonic()
+            if now - last >= PROGRESS_EVERY or done_n == total:
+                last = now
+                log(f"{label}: {100.0 * done_n / total:.0f} % ({done_n:,} of {total:,} inputs), {now - t0:.0f} s")
+    return out
+
+
+def _parse_forward(parts: list[list[list[str]]]) -> dict:
+    acc: dict = {"n": 0, "status": [0, None], "nonfinite": [0, None], "stage": [0, None], "err": {}, "mono": {},
+                 "rt": None, "dl": None}
+    for recs in parts:
+        for r in recs:
+            tag = r[0]
+            if tag == "n":
+                acc["n"] += int(r[1])
+            elif tag in ("status", "nonfinite", "stage"):
+                c = int(r[1])
+                if c and acc[tag][1] is None:
+                    acc[tag][1] = _hexf(r[2])
+                acc[tag][0] += c
+            elif tag == "err":
+                e, at, mx = _hexf(r[2]), _hexf(r[3]), _hexf(r[4])
+                cur = acc["err"].setdefault(r[1], [0.0, 0.0, 0.0])
+                if e > cur[0]:
+                    cur[0], cur[1] = e, at
+                cur[2] = max(cur[2], mx)
+            elif tag == "mono":
+                c, w, at = int(r[2]), int(r[3]), _hexf(r[4])
+                cur = acc["mono"].setdefault(r[1], [0, 0, 0.0])
+                cur[0] += c
+                if w > cur[1]:
+                    cur[1], cur[2] = w, at
+            elif tag == "rt":
+                cur = acc["rt"] or [0, 0, 0.0, 0.0]
+                cur[0] += int(r[1])
+                cur[1] += int(r[2])
+                e = _hexf(r[3])
+                if e > cur[2] or e != e:
+                    cur[2], cur[3] = e, _hexf(r[4])
+                acc["rt"] = cur
+            elif tag == "dl":
+                lo, lo_at, hi, hi_at = (_hexf(x) for x in r[1:5])
+                cur = acc["dl"]
+                if cur is None:
+                    acc["dl"] = [lo, lo_at, hi, hi_at]
+                else:
+                    if lo < cur[0]:
+                        cur[0], cur[1] = lo, lo_at
+                    if hi > cur[2]:
+                        cur[2], cur[3] = hi, hi_at
+    return acc
+
+
+def _parse_inverse(parts: list[list[list[str]]]) -> dict:
+    acc = {"n": 0, "not_ok": 0, "not_ok_at": None, "nonfinite": 0, "viol": 0, "worst": 0, "at": 0.0}
+    for recs in parts:
+        for r in recs:
+            if r[0] == "n":
+                acc["n"] += int(r[1])
+            elif r[0] == "status":
+                if int(r[1]) and acc["not_ok_at"] is None:
+                    acc["not_ok_at"] = _hexf(r[2])
+                acc["not_ok"] += int(r[1])
+            elif r[0] == "nonfinite":
+                acc["nonfinite"] += int(r[1])
+            elif r[0] == "inv":
+                acc["viol"] += int(r[1])
+                if int(r[2]) > acc["worst"]:
+                    acc["worst"], acc["at"] = int(r[2]), _hexf(r[3])
+    return acc
+
+
+def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int = 1, workers: int | None = None,
+          log=print, use_cache: bool = True) -> SweepResult:
+    """Sweep the float pair ``gen_dir/<name>.{h,c}`` (every float when ``stride = 1``); see the module doc."""
+    if scene.target.real != "float":
+        raise ValueError(f"{scene.name}: an exhaustive sweep is for float builds (real = {scene.target.real!r})")
+    name, NAME = scene.name, scene.name.upper()
+    gen_dir, work = Path(gen_dir), Path(work)
+    header = (gen_dir / f"{name}.h").read_text()
+    budget = scene.target.max_error
+    c = model.const
+    ends = [scene.range.p_min, scene.range.p_max] + ([c.P_c] if scene.range.p_min < c.P_c < scene.range.p_max else [])
+    dl_scale = float(np.max(np.abs(model.forward(np.array(ends, float))["dl"])))
+    rt_abs = budget * dl_scale
+    cache = _cache_dir() if use_cache else None
+    ck = _cache_key(scene, gen_dir, stride, rt_abs)
+    if cache is not None and (cache / f"{ck}.json").is_file():
+        res = SweepResult.from_json((cache / f"{ck}.json").read_text())
+        res.cached = True
+        log(f"[{name}] {'exhaustive' if stride == 1 else 'sampled'} sweep: unchanged code, result from the cache "
+            f"({ck[:12]}; it took {res.seconds:.0f} s on {res.workers} workers)")
+        return res
+    t0 = time.monotonic()
+    workers = workers or os.cpu_count() or 1
+    ref_dir, ref_errs, ref_n = build_reference(scene, model, work, log)
+    rs = reference_scene(scene)
+    exe = host.build_sweep(name, gen_dir, rs.name, ref_dir, work / "sweep")
+    p_lo = float(np.float32(_macro(header, f"{NAME}_P_MIN")))
+    p_hi = float(np.float32(_macro(header, f"{NAME}_P_MAX")))
+    k_lo, k_hi = key(p_lo), key(p_hi)
+    # contact floats cost more (newton) than stage-0 ones: cut each stage into its own chunks
+    pc = _macro(header, f"{NAME}_P_C")
+    cuts = [k_lo, k_hi]
+    if pc is not None and p_lo < pc < p_hi:
+        kc = key(pc)
+        kc = k_lo + ((kc - k_lo) // stride) * stride
+        if k_lo < kc < k_hi:
+            cuts = [k_lo, kc, k_hi]
+    jobs = []
+    nparts = workers * CHUNKS_PER_WORKER
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        for lo, hi in _chunks(a, b, nparts // (len(cuts) - 1), stride):
+            seeded = lo != k_lo
+            jobs.append(("f", [("+f" if seeded else "f"), str(lo), str(hi), str(stride), repr(rt_abs)],
+                         (hi - lo) // stride + (0 if seeded else 1)))
+    total = sum(j[2] for j in jobs)
+    what = "exhaustive" if stride == 1 else f"sampled (every {stride}th float)"
+    log(f"[{name}] {what} sweep of the forward: {total:,} floats in [{p_lo:g}, {p_hi:g}] Pa on {workers} workers ...")
+    fwd = _parse_forward(_run_pool(exe, jobs, workers, log, f"[{name}] forward", total))
+    errs, at, rmax = {}, {}, {}
+    for f, (e, a, mx) in fwd["err"].items():
+        errs[f] = e / mx if mx > 0 else e
+        at[f], rmax[f] = a, mx
+    res = SweepResult(name, stride, fwd["n"], p_lo, p_hi, errs, at, rmax, fwd["mono"],
+                      status_bad=fwd["status"][0], nonfinite=fwd["nonfinite"][0], stage_mismatch=fwd["stage"][0],
+                      dl_range=fwd["dl"], ref_errors=ref_errs, ref_grid=ref_n, workers=workers)
+    if fwd["rt"] is not None:
+        rt = fwd["rt"]
+        scale = rmax.get("dl", dl_scale) or 1.0
+        res.rt = {"not_ok": rt[0], "over": rt[1], "max": rt[2] / scale, "at": rt[3]}
+    dmin, dmax = _macro(header, f"{NAME}_DL_MIN"), _macro(header, f"{NAME}_DL_MAX")
+    if scene.outputs.inverse and dmin is not None and dmax is not None:
+        ka, kb = key(dmin), key(dmax)
+        jobs = []
+        for lo, hi in _chunks(ka, kb, nparts, stride):
+            seeded = lo != ka
+            jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride)],
+                         (hi - lo) // stride + (0 if seeded else 1)))
+        total = sum(j[2] for j in jobs)
+        log(f"[{name}] {what} sweep of the inverse: {total:,} floats in [DL_MIN, DL_MAX] = [{dmin:.9g}, {dmax:.9g}] m ...")
+        inv = _parse_inverse(_run_pool(exe, jobs, workers, log, f"[{name}] inverse", total))
+        inv["lo"], inv["hi"] = float(np.float32(dmin)), float(np.float32(dmax))
+        res.inv = inv
+    res.seconds = time.monotonic() - t0
+    log(f"[{name}] {what} sweep done in {res.seconds:.0f} s")
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        tmp = cache / f"{ck}.{os.getpid()}.tmp"
+        try:
+            tmp.write_text(res.to_json())
+            os.replace(tmp, cache / f"{ck}.json")
+        except OSError:
+            tmp.unlink(missing_ok=True)
+    return res
+
+
+__all__ = ["SweepResult", "sweep", "reference_scene", "build_reference", "REF_TOL", "key", "from_key"]
