@@ -321,13 +321,16 @@ def test_committed_source_text():
     assert not re.search(r"\b(malloc|calloc|realloc|free)\s*\(", code)
     assert re.findall(r"^int (\w+)\(", code, flags=re.M) == ["eff3_forward", "eff3_inverse"]
     assert re.search(r"^static int eff3_m0_forward\(", code, flags=re.M)
-    assert not re.search(r"\bcasadi_f\d", code), "CasADi internals not renamed"
+    # the CasADi internals are named by CODEGEN_PREFIX at compile time (tests/test_emit_templates.py checks
+    # the preprocessed file); in the text, the kinematics block's CasADi body is its casadi_f0
+    assert "#define CODEGEN_PREFIX eff3_m0_ca_" in code and "#define CODEGEN_PREFIX eff3_ca_" in code
 
-    def body(sig):
-        i = code.index(sig)
+    def body(sig, start=0):
+        i = code.index(sig, start)
         return code[i:code.index("\n}\n", i)]
 
-    fwd = body("int eff3_forward(") + body("static void eff3_kin_eval(") + body("static int eff3_k_f0(")
+    kin = code.index("#define CODEGEN_PREFIX eff3_ca_")
+    fwd = body("int eff3_forward(") + body("static void eff3_kin_eval(") + body("static int casadi_f0(", kin)
     assert not re.search(r"\b(atan2?f?|acosf?|sqrtf?)\s*\(", fwd)
     assert "/" not in fwd
 

@@ -5,7 +5,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from mpam_codegen.emit.actuator import Emitted, emit_scene, write  # noqa: F401
+from mpam_codegen.emit.actuator import Emitted, emit_scene, write  # noqa: F401  (re-exported)
 from mpam_codegen.pipeline import actuator
 from mpam_codegen.pipeline.effector import build_effector
 from mpam_codegen.pipeline.files import output_folder
@@ -34,7 +34,7 @@ def build_scenes(specs, out_dir: Path, check: bool = False, verbose: bool = True
         res = [build_scene(sc, fresh, log=log) for sc in scenes]
         stale = []
         for sc in scenes:
-            for suffix in (".h", ".c"):
+            for suffix in (".h", ".c", ".json"):
                 a, b = fresh / f"{sc.name}{suffix}", out_dir / f"{sc.name}{suffix}"
                 if not b.exists() or a.read_bytes() != b.read_bytes():
                     stale.append(str(b))
