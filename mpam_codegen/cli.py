@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import traceback
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 from mpam_codegen.reports.effector_doc import write_section as write_effector_section
 from mpam_codegen.calibrate import fit as fit_mod
+from mpam_codegen.check import verify as verify_mod
 from mpam_codegen.reports.fit_plot import plot_fit
 
 #: errors a command raises for a reason the user can act on: printed as their message
@@ -159,6 +161,16 @@ def cmd_avr(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    """The checks of docs/verify.md on the emitted pair of a scene; exit status 1 when one fails."""
+    sc = scene_mod.load(args.scene)
+    log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    with tempfile.TemporaryDirectory(prefix="mpam_verify_") as tmp:
+        rep = verify_mod.verify(sc, Path(args.dir), Path(tmp), exhaustive_sweep=args.exhaustive, log=log)
+    sys.stdout.write(verify_mod.table(rep))
+    return 0 if rep.ok else 1
+
+
 def cmd_fit(args) -> int:
     """Calibrate a scene to measurements (docs/fit.md): FITTED.toml, the report on stdout, warnings on stderr."""
     res = fit_mod.run(args.scene, args.data, args.free, args.out, args.pressure_unit, args.length_unit,
@@ -216,6 +228,18 @@ def main(argv: list[str] | None = None) -> int:
     bn.add_argument("--out", default="docs/bench.md")
     bn.add_argument("--quick", action="store_true", help="small grids and few repeats (a smoke test)")
     bn.set_defaults(func=cmd_bench)
+
+    vf = sub.add_parser("verify", help="check an emitted pair: every float's error against the header, "
+                                       "monotonicity, round trip, statuses under compiler flags and sanitizers "
+                                       "(docs/verify.md)")
+    vf.add_argument("--scene", required=True, help="scene file or shipped name")
+    vf.add_argument("--dir", default="generated", help="folder holding <name>.h, <name>.c, <name>.json "
+                                                       "(default: generated)")
+    vf.add_argument("--exhaustive", action="store_true", help="every float of the range (float actuator scenes; "
+                                                              "about 2 minutes on 2 cores); an end-effector: "
+                                                              "10x the random triples")
+    vf.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    vf.set_defaults(func=cmd_verify)
 
     ft = sub.add_parser("fit", help="calibrate a scene to measured pressure against displacement; writes a "
                                     "scene that builds (docs/fit.md)")

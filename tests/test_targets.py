@@ -64,8 +64,10 @@ def test_no_makefile_inside_the_package():
     """The package compiles its harnesses from Python; c_harness/ keeps the user's Makefiles."""
     found = [p.relative_to(ROOT) for p in PKG.rglob("*") if p.name == "Makefile" or p.suffix == ".mk"]
     assert not found, found
-    # and one harness C file per target, serving actuator and effector
-    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "harness.c", "harness.c"]
+    # one harness C file per target, serving actuator and effector; the host's bench, its exhaustive
+    # sweep and its contract harness (docs/verify.md)
+    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "contract.c", "harness.c",
+                                                                      "harness.c", "sweep.c"]
 
 
 # --------------------------------------------------------------------------- [target] mcu

@@ -10,6 +10,7 @@ from mpam_codegen.physics import reference
 from mpam_codegen.physics.lookup import reference_at
 
 from mpam_codegen.targets import host as verify_host
+from mpam_codegen.emit.actuator import inverse_ends
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import Scene
 
@@ -47,3 +48,47 @@ def measure_forward(scene: Scene, model: Model, gen_dir: Path, build_dir: Path,
     rows = verify_host.as_arrays(verify_host.run_forward(exe, p))
     ref = reference_at(model, p)
     return errors(rows, ref, scene.outputs.fields), len(p)
+
+
+def forward_ends(scene: Scene, model: Model, gen_dir: Path, build_dir: Path) -> dict | None:
+    """:func:`mpam_codegen.emit.actuator.inverse_ends` with the displacements the emitted forward computes.
+
+    ``gen_dir`` holds an emission of the scene (its forward is what matters: the inverse's range does
+    not change it).  None when the scene's fields lack dl (the inverse then keeps the model's ends).
+    """
+    if "dl" not in scene.outputs.fields:
+        return None
+    ends = inverse_ends(scene, model)
+    exe = verify_host.build_harness(scene.name, gen_dir, build_dir)
+    ps = [p for v in ends.values() for p in v[:2]]
+    dl = verify_host.as_arrays(verify_host.run_forward(exe, ps))["dl"]
+    out, i = {}, 0
+    for k, (plo, phi, _, _) in ends.items():
+        out[k] = (plo, phi, float(dl[i]), float(dl[i + 1]))
+        i += 2
+    return out
+
+
+def contact_start(scene: Scene, model: Model, gen_dir: Path, build_dir: Path) -> dict | None:
+    """Where the contact stage should start so the emitted code neither jumps nor turns at P_C.
+
+    Per field among the outputs: stage 0's own output at the largest real below P_C (the emitted
+    code of any tier of the scene in ``gen_dir``: stage 0 is the same in all) plus the reference's
+    change from there to P_C (for the derivatives, which jump at the kink: the reference at P_C).
+    None when the range does not cross P_C.
+    """
+    c, real = model.const, scene.target.real
+    dt = real_dtype(real)
+    if not (model.has_contact and scene.range.p_min < c.P_c <= scene.range.p_max):
+        return None
+    pc = dt(round_up(c.P_c, dt))
+    below = float(np.nextafter(pc, dt(-np.inf)))
+    if below < scene.range.p_min:
+        return None
+    exe = verify_host.build_harness(scene.name, gen_dir, build_dir)
+    s0 = verify_host.as_arrays(verify_host.run_forward(exe, [below]))
+    ref = reference_at(model, np.array([below, float(pc)]))
+    out = {f: float(s0[f][0]) + float(ref[f][1] - ref[f][0]) for f in ("dl", "beta", "dr", "p_o")
+           if f in scene.outputs.fields}
+    out.update({f: float(ref[f][1]) for f in ("ddl_dp", "dbeta_dp") if f in scene.outputs.fields})
+    return out

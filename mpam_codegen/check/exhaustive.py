@@ -37,7 +37,11 @@ import numpy as np
 
 from mpam_codegen.check.accuracy import errors as field_errors
 from mpam_codegen.check.accuracy import pressure_grid
+from mpam_codegen.check import effector as check_effector
 from mpam_codegen.emit.actuator import emit_scene, write
+from mpam_codegen.emit.effector import emit_effector
+from mpam_codegen.emit.effector import write as write_effector
+from mpam_codegen.physics import effector as ef
 from mpam_codegen.physics.lookup import reference_at
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import FIELDS, Scene
@@ -125,8 +129,9 @@ class SweepResult:
 
 
 def reference_scene(scene: Scene) -> Scene:
-    """The double ``newton`` build of the same actuator: every field, an inverse, on the host."""
-    sc = scene.changed("outputs", fields=list(FIELDS), inverse=True)
+    """The double ``newton`` build of the same actuator: every field, on the host (no inverse: the sweep
+    compares the float inverse with the float forward and the physics' directions)."""
+    sc = scene.changed("outputs", fields=list(FIELDS), inverse=False)
     sc = sc.changed("target", real="double", tier="newton", mcu="host")
     return sc.changed(name=f"{scene.name}_dref")
 
@@ -285,8 +290,13 @@ def _parse_inverse(parts: list[list[list[str]]]) -> dict:
 
 
 def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int = 1, workers: int | None = None,
-          log=print, use_cache: bool = True) -> SweepResult:
-    """Sweep the float pair ``gen_dir/<name>.{h,c}`` (every float when ``stride = 1``); see the module doc."""
+          log=print, use_cache: bool = True, stride0: int | None = None) -> SweepResult:
+    """Sweep the float pair ``gen_dir/<name>.{h,c}`` (every float when ``stride = 1``); see the module doc.
+
+    ``stride0``: the stride below P_C and of the inverse when they should differ from the contact
+    stage's (a sampled sweep: every float in contact, every stride0-th elsewhere).
+    """
+    stride0 = stride if stride0 is None else stride0
     if scene.target.real != "float":
         raise ValueError(f"{scene.name}: an exhaustive sweep is for float builds (real = {scene.target.real!r})")
     name, NAME = scene.name, scene.name.upper()
@@ -298,11 +308,11 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     dl_scale = float(np.max(np.abs(model.forward(np.array(ends, float))["dl"])))
     rt_abs = budget * dl_scale
     cache = _cache_dir() if use_cache else None
-    ck = _cache_key(scene, gen_dir, stride, rt_abs)
+    ck = _cache_key(scene, gen_dir, stride * 1_000_003 + stride0, rt_abs)
     if cache is not None and (cache / f"{ck}.json").is_file():
         res = SweepResult.from_json((cache / f"{ck}.json").read_text())
         res.cached = True
-        log(f"[{name}] {'exhaustive' if stride == 1 else 'sampled'} sweep: unchanged code, result from the cache "
+        log(f"[{name}] {'exhaustive' if stride == stride0 == 1 else 'sampled'} sweep: unchanged code, result from the cache "
             f"({ck[:12]}; it took {res.seconds:.0f} s on {res.workers} workers)")
         return res
     t0 = time.monotonic()
@@ -315,28 +325,31 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     k_lo, k_hi = key(p_lo), key(p_hi)
     # contact floats cost more (newton) than stage-0 ones: cut each stage into its own chunks
     pc = _macro(header, f"{NAME}_P_C")
-    cuts = [k_lo, k_hi]
+    cuts, strides = [k_lo, k_hi], [stride0]
     if pc is not None and p_lo < pc < p_hi:
         kc = key(pc)
-        kc = k_lo + ((kc - k_lo) // stride) * stride
+        kc = k_lo + ((kc - k_lo) // stride0) * stride0
         if k_lo < kc < k_hi:
-            cuts = [k_lo, kc, k_hi]
+            cuts, strides = [k_lo, kc, k_hi], [stride0, stride]
+    elif pc is not None and pc <= p_lo:
+        strides = [stride]
     jobs = []
     nparts = workers * CHUNKS_PER_WORKER
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        for lo, hi in _chunks(a, b, nparts // (len(cuts) - 1), stride):
+    for a, b, st in zip(cuts[:-1], cuts[1:], strides):
+        for lo, hi in _chunks(a, b, nparts // (len(cuts) - 1), st):
             seeded = lo != k_lo
-            jobs.append(("f", [("+f" if seeded else "f"), str(lo), str(hi), str(stride), repr(rt_abs)],
-                         (hi - lo) // stride + (0 if seeded else 1)))
+            jobs.append(("f", [("+f" if seeded else "f"), str(lo), str(hi), str(st), repr(rt_abs)],
+                         (hi - lo) // st + (0 if seeded else 1)))
     total = sum(j[2] for j in jobs)
-    what = "exhaustive" if stride == 1 else f"sampled (every {stride}th float)"
+    what = ("exhaustive" if stride == stride0 == 1 else
+            f"sampled (every float in contact, 1 in {stride0} below P_C and of the inverse)")
     log(f"[{name}] {what} sweep of the forward: {total:,} floats in [{p_lo:g}, {p_hi:g}] Pa on {workers} workers ...")
     fwd = _parse_forward(_run_pool(exe, jobs, workers, log, f"[{name}] forward", total))
     errs, at, rmax = {}, {}, {}
     for f, (e, a, mx) in fwd["err"].items():
         errs[f] = e / mx if mx > 0 else e
         at[f], rmax[f] = a, mx
-    res = SweepResult(name, stride, fwd["n"], p_lo, p_hi, errs, at, rmax, fwd["mono"],
+    res = SweepResult(name, max(stride, stride0), fwd["n"], p_lo, p_hi, errs, at, rmax, fwd["mono"],
                       status_bad=fwd["status"][0], nonfinite=fwd["nonfinite"][0], stage_mismatch=fwd["stage"][0],
                       dl_range=fwd["dl"], ref_errors=ref_errs, ref_grid=ref_n, workers=workers)
     if fwd["rt"] is not None:
@@ -347,10 +360,12 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     if scene.outputs.inverse and dmin is not None and dmax is not None:
         ka, kb = key(dmin), key(dmax)
         jobs = []
-        for lo, hi in _chunks(ka, kb, nparts, stride):
+        rising = bool(model.has_contact and float(np.diff(model.forward(
+            np.array([max(c.P_c, scene.range.p_min), scene.range.p_max]))["dl"])[0]) > 0)
+        for lo, hi in _chunks(ka, kb, nparts, stride0):
             seeded = lo != ka
-            jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride)],
-                         (hi - lo) // stride + (0 if seeded else 1)))
+            jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride0), "1" if rising else "-1"],
+                         (hi - lo) // stride0 + (0 if seeded else 1)))
         total = sum(j[2] for j in jobs)
         log(f"[{name}] {what} sweep of the inverse: {total:,} floats in [DL_MIN, DL_MAX] = [{dmin:.9g}, {dmax:.9g}] m ...")
         inv = _parse_inverse(_run_pool(exe, jobs, workers, log, f"[{name}] inverse", total))
@@ -369,4 +384,161 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     return res
 
 
-__all__ = ["SweepResult", "sweep", "reference_scene", "build_reference", "REF_TOL", "key", "from_key"]
+# ============================================================================ end-effector
+#: The double end-effector reference must agree with the mpmath reference to this (its grid, every output).
+EFF_REF_TOL = 1e-11
+
+
+def effector_reference_scene(eff):
+    """The double ``newton`` build of the same end-effector (on the host)."""
+    sc = eff.changed("target", real="double", tier="newton", mcu="host")
+    return sc.changed(name=f"{eff.name}_dref")
+
+
+def build_effector_reference(eff, work: Path, log=print, n: int = 7) -> tuple[Path, float]:
+    """Emit the double end-effector into ``work/eref`` and check it against mpmath on an n^3 grid."""
+    rs = effector_reference_scene(eff)
+    m = ef.EffectorModel(rs)
+    acts = [emit_scene(sc, mm, make_tier(sc, mm)) for sc, mm in zip(m.scenes, m.models)]
+    em = emit_effector(rs, m, acts)
+    gen = work / "eref"
+    write_effector(em, gen)
+    exe = check_effector.build_host(rs.name, gen, work / "eref_build")
+    P = ef.pressure_grid(m, n)
+    rows = check_effector.run_forward(exe, P, jacobian=rs.outputs.jacobian)
+    ref = ef.reference_forward(rs, P)
+    rest = ref["tip"][np.argmin(P.sum(axis=1))]
+    e = ef.normalized_errors(rows, ref, rest, rs.outputs.jacobian)
+    worst = max(e.values())
+    if worst > EFF_REF_TOL:
+        raise RuntimeError(f"{rs.name}: the double reference build is {worst:.2g} off the mpmath reference "
+                           f"(> {EFF_REF_TOL:g}): it cannot check a float build")
+    log(f"[{eff.name}] reference build {rs.name} (double newton) checked against mpmath: max {worst:.2g} on "
+        f"{len(P):,} pressure triples")
+    return gen, worst
+
+
+@dataclass
+class EffectorSample:
+    """A random sample of pressure triples through the float end-effector and its double build."""
+
+    scene: str
+    n: int
+    seed: int
+    errors: dict  # x, y, z (by D), J (by max |J_ref|), dl (per MPAM by its max |dl_ref|), inverse (by D)
+    D: float
+    status_bad: int
+    nonfinite: int
+    rt_not_ok: int
+    ref_error: float
+    workers: int = 1
+    seconds: float = 0.0
+
+
+def effector_sample(eff, gen_dir: Path, work: Path, *, n: int = 1_000_000, seed: int = 1,
+                    workers: int | None = None, log=print) -> EffectorSample:
+    """``n`` random pressure triples (each coordinate p_min, p_max or uniform) through the float pair
+    ``gen_dir/<name>.{h,c}`` and a double newton build of the same end-effector; the round trip
+    forward(inverse(tip)) at every float tip of the sample."""
+    t0 = time.monotonic()
+    name = eff.name
+    workers = workers or os.cpu_count() or 1
+    ref_dir, ref_err = build_effector_reference(eff, work, log)
+    rs = effector_reference_scene(eff)
+    exe = host.build_sweep(name, gen_dir, rs.name, ref_dir, work / "esweep", defines=("-DHARNESS_EFFECTOR",))
+    parts = max(1, min(workers * CHUNKS_PER_WORKER, n // 1000 or 1))
+    sizes = [n // parts + (1 if i < n % parts else 0) for i in range(parts)]
+    jobs = [("e", ["e", str(seed * 1_000_003 + i), str(k)], k) for i, k in enumerate(sizes) if k]
+    log(f"[{name}] sampled sweep: {n:,} random pressure triples on {workers} workers ...")
+    out = _run_pool(exe, jobs, workers, log, f"[{name}] sample", n)
+    jac = eff.outputs.jacobian
+    nout = 15 if jac else 6
+    err, ref = np.zeros(nout), np.zeros(nout)
+    D = 0.0
+    st = nf = rt_bad = 0
+    rt = 0.0
+    for recs in out:
+        for r in recs:
+            if r[0] == "status":
+                st += int(r[1])
+            elif r[0] == "nonfinite":
+                nf += int(r[1])
+            elif r[0] == "disp":
+                D = max(D, _hexf(r[1]))
+            elif r[0] == "eerr":
+                k = int(r[1])
+                err[k] = max(err[k], _hexf(r[2]))
+                ref[k] = max(ref[k], _hexf(r[3]))
+            elif r[0] == "ert":
+                rt_bad += int(r[1])
+                rt = max(rt, _hexf(r[2]))
+    e = {c: float(err[i] / D) for i, c in enumerate("xyz")}
+    if jac:
+        e["J"] = float(err[3:12].max() / ref[3:12].max())
+    e["dl"] = float(max(err[-3 + j] / ref[-3 + j] for j in range(3) if ref[-3 + j] > 0))
+    if eff.outputs.inverse:
+        e["inverse"] = float(rt / D)
+    res = EffectorSample(name, n, seed, e, D, st, nf, rt_bad, ref_err, workers, time.monotonic() - t0)
+    log(f"[{name}] sampled sweep done in {res.seconds:.0f} s: " + ", ".join(f"{k} {v:.2g}" for k, v in e.items()))
+    return res
+
+
+def stated(x: float) -> float:
+    """``x`` rounded up to two significant digits, strictly (the header's figure is a bound)."""
+    if not x > 0:
+        return 0.0
+    exp = math.floor(math.log10(x))
+    mant = math.ceil(x / 10.0 ** (exp - 1))
+    while True:
+        v = float(f"{mant / 10:.1f}e{exp}")
+        if v >= x:
+            return v
+        mant += 1
+
+
+def describe(res: SweepResult) -> str:
+    """The header's sentence on how its figures were obtained."""
+    return (f"a bound over every float in [p_min, p_max]: the largest over all {res.n:,} of them of the host "
+            f"build of this code against a double newton build of the same actuator, itself within "
+            f"{res.ref_error:.2g} of the mpmath reference on {res.ref_grid:,} pressures (docs/verify.md), plus "
+            f"that, rounded up")
+
+
+def problems(res: SweepResult, scene: Scene, header: str) -> list[str]:
+    """What the sweep found against the contract (docs/verify.md): [] when nothing."""
+    out = []
+    name, NAME = scene.name, scene.name.upper()
+    if res.status_bad:
+        out.append(f"the forward returned a status other than OK for {res.status_bad:,} floats inside the range")
+    if res.nonfinite:
+        out.append(f"{res.nonfinite:,} non-finite outputs")
+    if res.stage_mismatch:
+        out.append(f"the stage differs from the reference's at {res.stage_mismatch:,} floats")
+    for f, (n, worst, at) in res.mono.items():
+        if n:
+            out.append(f"{f} is not monotone at {n:,} pairs of consecutive floats (worst {worst} ulp, at p = {at!r})")
+    if res.rt is not None:
+        if res.rt["not_ok"]:
+            out.append(f"inverse(forward(p).dl) is not OK for {res.rt['not_ok']:,} floats")
+        if not res.rt["max"] <= scene.target.max_error:
+            out.append(f"the round trip lands {res.rt['max']:.2g} (normalized) from dl, above max_error "
+                       f"{scene.target.max_error:g} (at p = {res.rt['at']!r})")
+    if res.inv is not None:
+        if res.inv["not_ok"]:
+            out.append(f"the inverse is not OK for {res.inv['not_ok']:,} floats in [DL_MIN, DL_MAX]")
+        if res.inv["nonfinite"]:
+            out.append(f"the inverse gave {res.inv['nonfinite']:,} non-finite pressures")
+        if res.inv["viol"]:
+            out.append(f"p(dl) is not monotone at {res.inv['viol']:,} pairs of consecutive floats (worst "
+                       f"{res.inv['worst']} ulp, at dl = {res.inv['at']!r})")
+    dmin, dmax = _macro(header, f"{NAME}_DL_MIN"), _macro(header, f"{NAME}_DL_MAX")
+    if res.exhaustive and res.dl_range is not None and dmin is not None and dmax is not None:
+        lo, hi = float(np.float32(dmin)), float(np.float32(dmax))
+        if (res.dl_range[0], res.dl_range[2]) != (lo, hi):
+            out.append(f"DL_MIN, DL_MAX = {lo!r}, {hi!r} are not the forward's extremes {res.dl_range[0]!r}, "
+                       f"{res.dl_range[2]!r}")
+    return out
+
+
+__all__ = ["SweepResult", "sweep", "reference_scene", "build_reference", "REF_TOL", "key", "from_key", "stated",
+           "describe", "problems", "EffectorSample", "effector_sample", "effector_reference_scene"]

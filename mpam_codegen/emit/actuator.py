@@ -29,18 +29,23 @@ from mpam_codegen.version import __version__
 class InversePiece:
     """One branch of ``<name>_inverse``: a pressure interval and how p is found from dl on it."""
 
-    stage: int  # 0: closed form p = dl / (l0 eps0); 1: the tier's explicit inverse (a CasADi function)
+    stage: int  # 0: closed form p = dl / (l0 eps0); 1: the tier's explicit inverse, then the search
     final: bool  # the last piece is taken without testing dl
     dl_lo: str  # C literals: the displacements the piece reaches (tested when not final)
     dl_hi: str
     p_lo: str  # C literals: the piece's pressure interval (p is clamped to it)
     p_hi: str
     k_inv: str | None = None  # stage 0: 1 / (l0 eps0); None when nu = 0.5 (dl = 0 all through stage 0)
-    fn: str | None = None  # stage 1: the CasADi function (dl) -> (p, v)
+    fn: str | None = None  # stage 1: the CasADi function (dl) -> (p, v): the search's first guess
     sz_arg: int = 0
     sz_res: int = 0
     sz_iw: int = 0
     sz_w: int = 0
+    key_dl_lo: str = ""  # order keys (integer literals) of dl_lo, dl_hi, p_lo, p_hi
+    key_dl_hi: str = ""
+    key_p_lo: str = ""
+    key_p_hi: str = ""
+    rising: bool = False  # stage 1: the forward's dl rises with p on this piece (alpha above the lock)
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,7 @@ class ActuatorCode:
     choice_txt: str | None  # tier = "auto": what it chose and why
     grid_txt: str
     errors: tuple[tuple[str, str], ...] | None  # (field, normalized error, 2 digits rounded up)
+    error_how: str | None  # how the figures were obtained (the header's sentence before them)
     # ---- the header's C
     fields: tuple[str, ...]
     p_min_lit: str
@@ -91,6 +97,20 @@ class ActuatorCode:
     casadi_code: str  # CasADi's generated internals, cleaned (casadi_c.casadi_code)
     casadi_aliases: tuple[str, ...]  # the casadi_* names it maps through CASADI_PREFIX
     real_max: str
+    # ---- bit patterns: the wrapper classifies inputs by integer order keys (no flag changes them)
+    uint_t: str  # "uint32_t" / "uint64_t"
+    sint_t: str  # "int32_t" / "int64_t"
+    mag_mask: str  # all bits but the sign, as an unsigned literal
+    sign_mask: str
+    key_inf: str  # the key of +Inf: |key| >= it is NaN or Inf
+    key_p_min: str
+    key_p_max: str
+    key_p_c: str | None
+    key_dl_min: str | None
+    key_dl_max: str | None
+    s1_sz_res: int  # the contact stage's result slots (the inverse's search calls it for dl alone)
+    s1_dl_slot: int | None  # its dl output (None: no contact stage or no inverse)
+    step_cap: str  # the inverse's search: its steps stop doubling here (no overflow of the key type)
     sz_arg: int
     sz_res: int
     sz_iw: int
@@ -122,6 +142,26 @@ def _lit(x: float, real: str) -> str:
     return emit.c_literal(x, real)
 
 
+def real_key(x: float, real: str) -> int:
+    """The order key of ``x`` in the real type (as the emitted ``<name>_key``): integers in the order
+    of the reals, +0 and -0 both 0."""
+    ft, ut = (np.float32, np.uint32) if real == "float" else (np.float64, np.uint64)
+    b = int(np.array([x], dtype=ft).view(ut)[0])
+    sign = 1 << (31 if real == "float" else 63)
+    return -(b & (sign - 1)) if b & sign else b
+
+
+def key_lit(x: float, real: str) -> str:
+    """:func:`real_key` as a C integer literal of the key type."""
+    return f"{real_key(x, real)}{'L' if real == 'float' else 'LL'}"
+
+
+def _below(x: float, real: str) -> float:
+    """The largest value of the real type below ``x`` (itself of the real type)."""
+    ft = np.float32 if real == "float" else np.float64
+    return float(np.nextafter(ft(x), ft(-np.inf)))
+
+
 def _round_up_real(x: float, real: str) -> float:
     return round_up(x, np.float32) if real == "float" else float(x)
 
@@ -143,36 +183,71 @@ def _inverse_pieces(scene: Scene, model: Model) -> dict:
     return pieces
 
 
-def _inverse_data(scene: Scene, model: Model, tier: Tier) -> tuple[dict, tuple[InversePiece, ...]]:
-    """The numbers of <name>_inverse: DL_MIN / DL_MAX, the pressures at the ends, the pieces."""
+def inverse_ends(scene: Scene, model: Model) -> dict[str, tuple[float, float, float, float]]:
+    """Per stage the range reaches: (p at its start, p at its end, dl there, dl there).
+
+    The pressures are those of the real type the forward is evaluated at: stage 0 ends at the
+    largest real below P_C (the forward's stage test is ``p >= P_C``), stage 1 starts at P_C
+    (rounded up, as the header's P_C).  The displacements are the double model's; a build
+    replaces them by the emitted forward's own (:func:`emit_scene`'s ``dl_ends``).
+    """
+    c, real = model.const, scene.target.real
+    ft = np.float32 if real == "float" else np.float64
+    lo, hi = float(ft(scene.range.p_min)), float(ft(scene.range.p_max))
+    out = {}
+    if scene.range.p_min < c.P_c:
+        p0hi = hi if scene.range.p_max < c.P_c else _below(_round_up_real(c.P_c, real), real)
+        p0hi = max(p0hi, lo)
+        k = model.act.l0 * c.eps0
+        out["s0"] = (lo, p0hi, k * lo, k * p0hi)
+    if model.has_contact and scene.range.p_max >= c.P_c:
+        p1lo = max(_round_up_real(c.P_c, real), lo)
+        d = model.forward(np.array([max(c.P_c, scene.range.p_min), scene.range.p_max]))["dl"]
+        out["s1"] = (p1lo, hi, float(d[0]), float(d[1]))
+    return out
+
+
+def _inverse_data(scene: Scene, model: Model, tier: Tier,
+                  dl_ends: dict | None = None) -> tuple[dict, tuple[InversePiece, ...]]:
+    """The numbers of <name>_inverse: DL_MIN / DL_MAX, the pressures at the ends, the pieces.
+
+    ``dl_ends`` (from :func:`inverse_ends`, with the displacements the emitted forward computes at
+    those pressures) makes DL_MIN / DL_MAX and the pieces' ranges the forward's own; without it
+    they are the double model's.  On each stage the forward's dl is monotone (checked over every
+    float by ``verify``), so its extremes are at the stage's ends.
+    """
     real = scene.target.real
-    none = {"dl_min_lit": None, "dl_max_lit": None, "inv_p_at_min": None, "inv_p_at_max": None}
+    none = {"dl_min_lit": None, "dl_max_lit": None, "inv_p_at_min": None, "inv_p_at_max": None,
+            "key_dl_min": None, "key_dl_max": None}
     if not scene.outputs.inverse:
         return none, ()
     L = lambda x: _lit(x, real)  # noqa: E731
-    pieces = _inverse_pieces(scene, model)
+    K = lambda x: key_lit(x, real)  # noqa: E731
+    pieces = dl_ends or inverse_ends(scene, model)
+    ft = np.float32 if real == "float" else np.float64
     ends = []
-    for key, (plo, phi, dlo, dhi) in pieces.items():
-        dl_plo, dl_phi = (model.forward(np.array([plo, phi]))["dl"]) if key == "s1" else (
-            model.act.l0 * model.const.eps0 * plo, model.act.l0 * model.const.eps0 * phi)
-        ends += [(float(dl_plo), plo), (float(dl_phi), phi)]
+    for key, (plo, phi, dl_plo, dl_phi) in pieces.items():
+        ends += [(float(ft(dl_plo)), plo), (float(ft(dl_phi)), phi)]
     dl_min = min(e[0] for e in ends)
     dl_max = max(e[0] for e in ends)
     p_at_min = min(p for d, p in ends if d == dl_min)
     p_at_max = min(p for d, p in ends if d == dl_max)
     last = list(pieces)[-1]
     out = []
-    for key, (plo, phi, dlo, dhi) in pieces.items():
-        common = {"final": key == last, "dl_lo": L(dlo), "dl_hi": L(dhi), "p_lo": L(plo), "p_hi": L(phi)}
+    for key, (plo, phi, dl_plo, dl_phi) in pieces.items():
+        dlo, dhi = float(ft(min(dl_plo, dl_phi))), float(ft(max(dl_plo, dl_phi)))
+        common = {"final": key == last, "dl_lo": L(dlo), "dl_hi": L(dhi), "p_lo": L(plo), "p_hi": L(phi),
+                  "key_dl_lo": K(dlo), "key_dl_hi": K(dhi), "key_p_lo": K(plo), "key_p_hi": K(phi)}
         if key == "s0":
             k = model.act.l0 * model.const.eps0
             out.append(InversePiece(0, k_inv=L(1.0 / k) if k > 0 else None, **common))
         else:
             f = tier.inv1
             out.append(InversePiece(1, fn=f.name(), sz_arg=max(f.sz_arg(), 1), sz_res=max(f.sz_res(), 2),
-                                    sz_iw=max(f.sz_iw(), 1), sz_w=max(f.sz_w(), 1), **common))
+                                    sz_iw=max(f.sz_iw(), 1), sz_w=max(f.sz_w(), 1), rising=dl_phi > dl_plo,
+                                    **common))
     nums = {"dl_min_lit": L(dl_min), "dl_max_lit": L(dl_max), "inv_p_at_min": L(p_at_min),
-            "inv_p_at_max": L(p_at_max)}
+            "inv_p_at_max": L(p_at_max), "key_dl_min": K(dl_min), "key_dl_max": K(dl_max)}
     return nums, tuple(out)
 
 
@@ -198,8 +273,14 @@ def _fmt_err(e: float) -> str:
 
 def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = None,
                errors: dict[str, float] | None = None, grid_size: int | None = None,
-               choice: str | None = None) -> Emitted:
-    """Render the header and source of one scene (pure: writes nothing)."""
+               choice: str | None = None, dl_ends: dict | None = None, error_how: str | None = None) -> Emitted:
+    """Render the header and source of one scene (pure: writes nothing).
+
+    ``errors``: the normalized error per field the header states (rounded up to two digits);
+    ``error_how``: how they were obtained (default: measured on ``grid_size`` pressures against
+    the mpmath reference).  ``dl_ends``: :func:`inverse_ends` with the emitted forward's own
+    displacements (DL_MIN, DL_MAX and the inverse's pieces then are the forward's).
+    """
     if scene.actuator.model != "force-balance":
         raise SceneError(f"{scene.source}: [actuator] model = {scene.actuator.model!r} is Python only: "
                          "C is generated for model = \"force-balance\"")
@@ -211,13 +292,18 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
     use_s0 = lo < c.P_c
     use_s1 = tier.has_s1 and hi >= c.P_c
     fwd_funs = ([tier.s0] if use_s0 else []) + ([tier.s1] if use_s1 and tier.s1 is not None else [])
-    surrogate = _surrogate_tables(tier.s1_fits, scene.outputs.fields, real) if use_s1 and tier.s1_fits else ()
-    inv_nums, inv_pieces = _inverse_data(scene, model, tier)
+    s1_outputs = tier.s1_outputs() if use_s1 else ()
+    surrogate = _surrogate_tables(tier.s1_fits, s1_outputs, real) if use_s1 and tier.s1_fits else ()
+    inv_nums, inv_pieces = _inverse_data(scene, model, tier, dl_ends)
+    s1_dl_slot = s1_outputs.index("dl") if scene.outputs.inverse and "dl" in s1_outputs else None
     all_funs = list(fwd_funs)
     if scene.outputs.inverse and use_s1 and tier.inv1 is not None:
         all_funs.append(tier.inv1)
     sz = lambda attr, least: max([least] + [getattr(f, attr)() for f in fwd_funs])  # noqa: E731
     pc_real = _round_up_real(c.P_c, real) if math.isfinite(c.P_c) else None
+    bits = 32 if real == "float" else 64
+    suffix = "UL" if real == "float" else "ULL"
+    K = lambda x: key_lit(x, real)  # noqa: E731
     data = dict(
         name=name, real=real, version=__version__,
         actuator_txt=(f"E = {a.E:g} Pa, nu = {a.nu:g}, r_i = {a.r_i:g} m, r_b = {a.r_b:g} m, gap = {a.gap:g} m,",
@@ -227,10 +313,18 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
         tier_txt=tier.describe(), choice_txt=choice or None,
         grid_txt=f"{grid_size:,}" if grid_size else "no",
         errors=tuple((k, _fmt_err(errors[k])) for k in scene.outputs.fields) if errors else None,
+        error_how=error_how or (f"measured on the host build of this code against the mpmath reference (MODEL.md "
+                                f"section 9) over {grid_size:,} pressures" if grid_size else None),
         fields=scene.outputs.fields, p_min_lit=_lit(lo, real), p_max_lit=_lit(hi, real),
         pc_lit=_lit(pc_real, real) if pc_real is not None else None, inverse=scene.outputs.inverse,
         real_max="FLT_MAX" if real == "float" else "DBL_MAX",
-        sz_arg=sz("sz_arg", 1), sz_res=sz("sz_res", len(scene.outputs.fields)), sz_iw=sz("sz_iw", 1),
+        uint_t=f"uint{bits}_t", sint_t=f"int{bits}_t", mag_mask=f"{hex((1 << (bits - 1)) - 1)}{suffix}",
+        sign_mask=f"{hex(1 << (bits - 1))}{suffix}", key_inf=K(math.inf), key_p_min=K(lo), key_p_max=K(hi),
+        key_p_c=K(pc_real) if pc_real is not None else None,
+        s1_sz_res=max([len(s1_outputs), 1] + ([tier.s1.sz_res()] if use_s1 and tier.s1 is not None else [])),
+        s1_dl_slot=s1_dl_slot, step_cap=f"{1 << 30}{'L' if real == 'float' else 'LL'}",
+        sz_arg=sz("sz_arg", 1), sz_res=max(sz("sz_res", len(scene.outputs.fields)), len(s1_outputs)),
+        sz_iw=sz("sz_iw", 1),
         sz_w=sz("sz_w", 1),
         dispatch="both" if use_s0 and use_s1 else ("s1" if use_s1 else "s0"),
         s0_fn=tier.s0.name(), s1_fn=tier.s1.name() if tier.s1 is not None else f"{name}_s1",
@@ -273,7 +367,7 @@ def manifest(em: Emitted) -> dict:
         "status": dict(contract.STATUS),
         "tier": em.tier.name, "tier_description": a.tier_txt, "choice": a.choice_txt,
         "errors": {k: float(v) for k, v in a.errors} if a.errors else None,
-        "error_grid": a.grid_txt,
+        "error_grid": a.grid_txt, "error_how": a.error_how,
     }
 
 

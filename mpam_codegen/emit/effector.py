@@ -49,6 +49,7 @@ class EffectorEmitted:
     source: str
     errors: dict | None = None
     actuators: list | None = None  # the single-actuator Emitted objects
+    error_how: str | None = None  # how the header's figures were obtained
 
     def manifest(self) -> dict:
         return manifest(self)
@@ -74,8 +75,12 @@ def _kin_eval(name: str, fn: ca.Function, ddl: bool, J: bool) -> dict:
 
 
 def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, errors: dict | None = None,
-                  grid_size: int | None = None) -> EffectorEmitted:
-    """Render <name>.h and <name>.c from the emitted actuators' data (pure: writes nothing)."""
+                  grid_size: int | None = None, error_how: str | None = None) -> EffectorEmitted:
+    """Render <name>.h and <name>.c from the emitted actuators' data (pure: writes nothing).
+
+    ``error_how``: how the header's figures were obtained (default: measured on ``grid_size``
+    pressure triples against the mpmath reference).
+    """
     name, real = eff.name, eff.target.real
     g = m.geo
     kin = m.kin_function(real)
@@ -121,7 +126,7 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
         "p_min_txt": f"{eff.range.p_min:g}", "p_max_txt": f"{eff.range.p_max:g}",
         "series_txt": m.series_for(real).describe(), "theta_txt": f"{m.theta_max:.4g}",
         "gn_max_iter": ef.GN_MAX_ITER, "gn_halvings": ef.GN_HALVINGS,
-        "grid_txt": f"{grid_size:,}" if grid_size else "no",
+        "grid_txt": f"{grid_size:,}" if grid_size else "no", "error_how": error_how,
         "errors": [(k, _fmt_err(errors[k])) for k in err_keys] if errors else None,
         "inverse_error": _fmt_err(errors["inverse"]) if errors and "inverse" in errors else None,
         "inverse_n": errors.get("inverse_n") if errors else None,
@@ -139,6 +144,9 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
         "kin_evals": evals, "inv_eval": inv_eval,
         "acts": [sc.name for sc in m.scenes], "index": list(m.index),
         "real_max": "FLT_MAX" if real == "float" else "DBL_MAX",
+        "uint_t": "uint32_t" if real == "float" else "uint64_t",
+        "mag_mask": "0x7fffffffUL" if real == "float" else "0x7fffffffffffffffULL",
+        "exp_mask": "0x7f800000UL" if real == "float" else "0x7ff0000000000000ULL",
         "math": {f: fmath(f) for f in ("sqrt", "atan2", "fabs")},
         "lit": {"zero": W(0.0), "one": W(1.0), "two": W(2.0), "half": W(0.5), "axis": W(2.0 ** -12),
                 "sixth": W(1.0 / 6.0), "damp": W(GN_DAMP[real]), "tiny": W(1e-30)},
@@ -148,7 +156,8 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
     wrapper = render("effector_wrapper.c.j2", e=e)
     kin_code = emit.casadi_code(funs, name, real, wrapper)
     e.update(kin_code=kin_code, kin_aliases=emit.casadi_aliases(kin_code))
-    return EffectorEmitted(eff, m, render("effector.h.j2", e=e), render("effector.c.j2", e=e), errors, act_ems)
+    return EffectorEmitted(eff, m, render("effector.h.j2", e=e), render("effector.c.j2", e=e), errors, act_ems,
+                           error_how)
 
 
 def manifest(em: EffectorEmitted) -> dict:
@@ -164,6 +173,7 @@ def manifest(em: EffectorEmitted) -> dict:
         "dl_box": [[float(m.dl_lo[j]), float(m.dl_hi[j])] for j in range(3)],
         "status": dict(contract.STATUS),
         "errors": {k: float(_fmt_err(v)) for k, v in e.items() if k in ("x", "y", "z", "J", "dl", "inverse")} or None,
+        "error_how": em.error_how,
         "actuators": [a.manifest() for a in em.actuators or ()],
         "index": list(m.index),
     }

@@ -21,7 +21,8 @@ import sympy
 
 from mpam_codegen import targets
 from mpam_codegen.check import cost as cost_model
-from mpam_codegen.check.accuracy import measure_forward
+from mpam_codegen.check import exhaustive
+from mpam_codegen.check.accuracy import contact_start, forward_ends, measure_forward
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write
 from mpam_codegen.physics.model import Model
 from mpam_codegen.pipeline.files import write_pair
@@ -62,6 +63,15 @@ def _round_estimate(x: float) -> str:
     return f"{int(round(x, -2)):,}"
 
 
+def start_values(scene: Scene, model: Model, work: Path) -> dict | None:
+    """The surrogate's start at P_C from stage 0's emitted code (:func:`~mpam_codegen.check.accuracy.contact_start`)."""
+    if not (model.has_contact and scene.range.p_min < model.const.P_c <= scene.range.p_max):
+        return None
+    em = emit_scene(scene, model, make_tier(scene, model, "newton:0"))
+    write(em, work / "s0" / "gen")
+    return contact_start(scene, model, work / "s0" / "gen", work / "s0" / "build")
+
+
 def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candidate]:
     """Every candidate of ``auto``: its C's error measured on the host, its cost estimated statically.
 
@@ -73,9 +83,10 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
     """
     budget = scene.target.max_error
     out = []
+    start = start_values(scene, model, work)
     for name in _candidates(scene, model):
         try:
-            tier = make_tier(scene, model, name)
+            tier = make_tier(scene, model, name, start=start)
         except ValueError as exc:  # e.g. the surrogate cannot reach the budget within its table limits
             log(f"[{scene.name}] auto: {name}: {exc}")
             continue
@@ -105,13 +116,8 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
     return out
 
 
-def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict, int, str]:
-    """The cheapest tier/variant whose measured error meets max_error, by the static cost model.
-
-    Float scenes are ranked by the model's worst case of ``<name>_forward`` on the ATmega2560
-    (``targets/avr/cost.py``), double scenes by the host's flop weights; measured cycles are
-    in docs/avr.md and tests/test_cost_model.py, which holds the model to simavr.
-    """
+def ranked_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candidate]:
+    """The candidates of ``auto`` that met max_error on the grid, cheapest first (static cost model)."""
     budget = scene.target.max_error
     cands = auto_candidates(scene, model, work, log)
     rows = [c for c in cands if c.eligible]
@@ -119,12 +125,63 @@ def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict
         raise SceneError(f"{scene.source}: [target] max_error = {budget:g}: no tier meets it "
                          f"(tried {', '.join(_candidates(scene, model))})")
     rows.sort(key=lambda c: (c.cost, c.name))
-    best = rows[0]
+    return rows
+
+
+def _choice(scene: Scene, best: Candidate, rows: list[Candidate], rejected: list[tuple[str, str]]) -> str:
+    budget = scene.target.max_error
     how = " (static cost model; measured figures: docs/avr.md)" if targets.of(scene).cost_unit == "cycles" else ""
-    others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows[1:])
-    choice = (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} <= max_error "
-              f"{budget:g}" + (f"; also met the budget: {others}" if others else ""))
-    return best.tier, best.errors, best.n, choice
+    others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows if r is not best
+                       and r.name not in dict(rejected))
+    rej = "; ".join(f"{n}: {why}" for n, why in rejected)
+    return (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} on the grid <= "
+            f"max_error {budget:g}" + (f"; cheaper, but failed the checks over every float: {rej}" if rej else "")
+            + (f"; also met the budget: {others}" if others else ""))
+
+
+def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict, int, str]:
+    """The cheapest tier/variant whose measured error meets max_error, by the static cost model.
+
+    Float scenes are ranked by the model's worst case of ``<name>_forward`` on the ATmega2560
+    (``targets/avr/cost.py``), double scenes by the host's flop weights; measured cycles are
+    in docs/avr.md and tests/test_cost_model.py, which holds the model to simavr.  (The build
+    goes further for float scenes: :func:`build_scene` takes the cheapest that also passes the
+    checks over every float.)
+    """
+    rows = ranked_candidates(scene, model, work, log)
+    best = rows[0]
+    return best.tier, best.errors, best.n, _choice(scene, best, rows, [])
+
+
+#: Double builds: the header's figure is the grid's times this margin (docs/verify.md, measured).
+DOUBLE_MARGIN = 10.0
+
+
+def finish(scene: Scene, model: Model, tier: Tier, grid_errors: dict, n: int, work: Path, log,
+           choice: str | None = None) -> tuple[Emitted | None, list[str]]:
+    """The measured build of one tier: the inverse's range from the emitted forward, then the header's figures.
+
+    Float scenes: every float of the range through the emitted C against a double newton build
+    (:func:`mpam_codegen.check.exhaustive.sweep`); the figures are bounds, and the sweep's findings
+    against the contract (monotonicity, round trip, statuses) come back as a list (empty: none).
+    Double scenes: the grid's figures times :data:`DOUBLE_MARGIN`.
+    """
+    em0 = emit_scene(scene, model, tier)
+    write(em0, work / "gen0")
+    dl_ends = forward_ends(scene, model, work / "gen0", work / "b0") if scene.outputs.inverse else None
+    em1 = emit_scene(scene, model, tier, dl_ends=dl_ends)
+    if scene.target.real == "float":
+        write(em1, work / "gen1")
+        res = exhaustive.sweep(scene, model, work / "gen1", work / "sweep", log=log)
+        found = exhaustive.problems(res, scene, em1.header)
+        errors = {f: exhaustive.stated(res.bound(f)) for f in scene.outputs.fields}
+        how = exhaustive.describe(res)
+    else:
+        found = []
+        errors = {f: grid_errors[f] * DOUBLE_MARGIN for f in scene.outputs.fields}
+        how = (f"measured on the host build of this code against the mpmath reference over {n:,} pressures, "
+               f"times a margin of {DOUBLE_MARGIN:g} (docs/verify.md)")
+    return emit_scene(scene, model, tier, errors, n, choice=choice, dl_ends=dl_ends, error_how=how), found
 
 
 def _tool_versions() -> str:
@@ -212,24 +269,47 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
         if scene.target.tier == "auto" and scene.actuator.model == "force-balance":
             log(f"[{scene.name}] tier = auto: measuring every candidate against max_error = "
                 f"{scene.target.max_error:g} ...")
-            tier, errors, n, choice = choose_auto(scene, model, tmpd, log)
-            log(f"[{scene.name}] {choice}")
-            em = emit_scene(scene, model, tier, errors, n, choice=choice)
+            rows = ranked_candidates(scene, model, tmpd, log)
+            if not measure:  # the grid's choice, unverified
+                em = emit_scene(scene, model, rows[0].tier, rows[0].errors, rows[0].n,
+                                choice=_choice(scene, rows[0], rows, []))
+                rows = []
+            rejected: list[tuple[str, str]] = []
+            for i, c in enumerate(rows):
+                log(f"[{scene.name}] auto: {c.name}, the cheapest left: the checks over every float ...")
+                em, found = finish(scene, model, c.tier, c.errors, c.n, tmpd / f"fin{i}", log,
+                                   choice=_choice(scene, c, rows, rejected))
+                over = [f for f, e in (em.errors or {}).items() if e > scene.target.max_error]
+                if over:
+                    found.append(f"{', '.join(over)} above max_error over every float")
+                if not found:
+                    log(f"[{scene.name}] {_choice(scene, c, rows, rejected)}")
+                    break
+                for f in found:
+                    log(f"[{scene.name}] auto: {c.name}: {f}")
+                rejected.append((c.name, found[0]))
+            else:
+                if measure:
+                    raise SceneError(f"{scene.source}: no tier that meets [target] max_error = "
+                                     f"{scene.target.max_error:g} on the grid passes the checks over every float: "
+                                     + "; ".join(f"{n}: {why}" for n, why in rejected))
         else:
-            tier = make_tier(scene, model)
+            tier = make_tier(scene, model, start=start_values(scene, model, tmpd) if measure else None)
             em = emit_scene(scene, model, tier)
             if measure:
                 write(em, tmpd / "gen")
                 log(f"[{scene.name}] {tier.name}: compiling with gcc and comparing with the mpmath reference ...")
                 errors, n = measure_forward(scene, model, tmpd / "gen", tmpd / "build")
-                worst = max(errors, key=errors.get)
-                if errors[worst] > scene.target.max_error:
+                em, found = finish(scene, model, tier, errors, n, tmpd / "fin", log)
+                for f in found:
+                    log(f"[{scene.name}] warning: tier = {scene.target.tier!r}: {f}")
+                worst = max(em.errors, key=em.errors.get)
+                if em.errors[worst] > scene.target.max_error:
                     raise SceneError(
                         f"{scene.source}: [target] max_error = {scene.target.max_error:g} is not met by tier = "
-                        f"{scene.target.tier!r}: its C measured {errors[worst]:.2g} on {worst} (normalized, "
-                        f"{n} pressures against the mpmath reference); choose tier = \"auto\" or \"newton\", "
-                        "or raise max_error")
-                em = emit_scene(scene, model, tier, errors, n)
+                        f"{scene.target.tier!r}: its C measured {em.errors[worst]:.2g} on {worst} (normalized; "
+                        f"{'every float of the range' if scene.target.real == 'float' else f'{n} pressures'} "
+                        f"against the reference); choose tier = \"auto\" or \"newton\", or raise max_error")
     write_pair(em, out_dir)
     if key is not None:
         _cache_store(cache, key, em)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mpam_codegen.check import effector as ev
+from mpam_codegen.check import exhaustive
 from mpam_codegen.emit.effector import EffectorEmitted, emit_effector, write
 from mpam_codegen.physics import effector as ef
 from mpam_codegen.pipeline.actuator import build_scene
@@ -16,6 +17,22 @@ from mpam_codegen.spec import SceneError
 
 #: pressures per axis of the build-time error grid (every triple: 16^3 = 4,096 with the P_c points)
 GRID_N = 13
+#: random pressure triples of the build's sampled sweep against a double build of the same effector
+SAMPLE_N = 200_000
+#: the header's figure: the larger of the grid's and the sample's, times this (docs/verify.md measures it)
+MARGIN = 2.0
+
+
+def figures(grid: dict, n_grid: int, sample: exhaustive.EffectorSample) -> tuple[dict, str]:
+    """The header's figures (each the larger of grid and sample, times :data:`MARGIN`) and how."""
+    out = dict(grid)
+    for k, v in sample.errors.items():
+        out[k] = exhaustive.stated(max(grid.get(k, 0.0), v) * MARGIN)
+    out.pop("inverse_n", None)
+    how = (f"the larger of a grid of {n_grid:,} pressure triples against the mpmath reference and "
+           f"{sample.n:,} random triples against a double build of this end-effector (itself within "
+           f"{sample.ref_error:.2g} of mpmath), times a margin of {MARGIN:g} (docs/verify.md), rounded up")
+    return out, how
 
 
 # ------------------------------------------------------------------ measure
@@ -67,7 +84,12 @@ def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = 
             write(em, tmpd / "gen")
             log(f"[{eff.name}] compiling with gcc and comparing with the mpmath reference ...")
             errors, n = measure(eff, m, tmpd / "gen", tmpd / "build")
-            em = emit_effector(eff, m, act_ems, errors, n)
+            sample = exhaustive.effector_sample(eff, tmpd / "gen", tmpd / "sample", n=SAMPLE_N, log=log)
+            if sample.status_bad or sample.nonfinite or sample.rt_not_ok:
+                log(f"[{eff.name}] warning: sampled sweep: {sample.status_bad} statuses not OK, {sample.nonfinite} "
+                    f"non-finite outputs, {sample.rt_not_ok} inverses of reached tips not OK")
+            errors, how = figures(errors, n, sample)
+            em = emit_effector(eff, m, act_ems, errors, n, error_how=how)
     write_pair(em, out_dir)
     log(f"[{eff.name}] wrote {out_dir / (eff.name + '.h')}, {out_dir / (eff.name + '.c')} "
         f"({time.monotonic() - t0:.1f} s)")

@@ -51,8 +51,11 @@ def parse_tier(name: str) -> tuple[str, int | None]:
     return base, (int(arg) if arg else None)
 
 
-def make_tier(scene: Scene, model: Model, tier: str | None = None) -> Tier:
-    """The tier named (or the scene's ``[target] tier``; ``auto`` is resolved by :mod:`build`)."""
+def make_tier(scene: Scene, model: Model, tier: str | None = None, start: dict | None = None) -> Tier:
+    """The tier named (or the scene's ``[target] tier``; ``auto`` is resolved by :mod:`build`).
+
+    ``start``: the surrogate's first values at P_C (:func:`mpam_codegen.check.accuracy.contact_start`).
+    """
     name = tier or scene.target.tier
     if name == "auto":
         name = "newton"
@@ -64,7 +67,7 @@ def make_tier(scene: Scene, model: Model, tier: str | None = None) -> Tier:
         return t
     if base == "generic":
         return generic_tier(scene, model)
-    return surrogate_tier(scene, model)
+    return surrogate_tier(scene, model, start)
 
 
 def tier_variants(scene: Scene) -> list[str]:

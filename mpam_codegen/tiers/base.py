@@ -1,9 +1,11 @@
 """The data every tier returns: CasADi functions, fits and step counts; never C text."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import casadi as ca
+import mpmath as mp
 import numpy as np
 
 from ..physics.model import Model
@@ -26,6 +28,17 @@ class Tier:
     def has_s1(self) -> bool:
         return self.s1 is not None or bool(self.s1_fits)
 
+    def s1_outputs(self) -> tuple[str, ...]:
+        """The contact stage's outputs in slot order: the scene's fields, then any the inverse needs
+        (``dl``, which the inverse's search evaluates, when the scene's fields lack it)."""
+        if self.s1 is not None:
+            return tuple(self.s1.name_out())
+        out = list(self.fields)
+        for f in self.s1_fits or ():
+            if f.field == "dl" and "dl" not in out:
+                out.append("dl")
+        return tuple(out)
+
     def describe(self) -> str:
         """One sentence for the generated header's tier line: the name and how the contact stage is computed."""
         return self.name
@@ -39,9 +52,73 @@ def _select(out: dict, fields) -> list:
     return [out[k] for k in fields]
 
 
-def _stage0_fun(model: Model, name: str, fields) -> ca.Function:
+def s1_names(scene) -> list[str]:
+    """The contact stage's outputs: the scene's fields, and dl when the inverse needs it (its search
+    evaluates the forward's own dl) and the fields lack it."""
+    names = list(scene.outputs.fields)
+    if scene.outputs.inverse and "dl" not in names:
+        names.append("dl")
+    return names
+
+
+def _beta_series(model: Model, real: str, p_top: float, max_degree: int):
+    """Stage 0's beta = acos(c0 + y), y = g eps0 p, as beta0 - y (a_1 + y (a_2 + ...)): (hi, lo, [a_k], g eps0).
+
+    With c0 = cos(alpha) (1 - k2/l0) / k1 >= 0 every a_k is positive, so for p >= 0 the float
+    evaluation is a chain of monotone operations (beta falls with p in every rounding, as the
+    physics' does), and beta0 = hi + lo is added last, so the result is nearly correctly rounded
+    (acos of a rounded argument is not: 1 + eps0 p carries only 24 bits).  Degree: the least whose
+    first neglected term is below 1e-3 of half an ulp over [0, p_top].  None when the series does
+    not fit (c0 < 0, or y too large for max_degree terms): stage 0 keeps acos.
+    """
+    a, c = model.act, model.const
+    if not (c.eps0 > 0 and math.isfinite(p_top) and p_top > 0):
+        return None
+    with mp.workdps(40):
+        al = mp.radians(mp.mpf(a.alpha_deg))
+        c0 = mp.cos(al) * (1 - mp.mpf(a.k2) / mp.mpf(a.l0)) / mp.mpf(a.k1)
+        g = mp.cos(al) / mp.mpf(a.k1)
+        if not (0 <= c0 < 1):
+            return None
+        ky = g * mp.mpf(c.eps0)
+        y_top = ky * mp.mpf(p_top)
+        coefs = mp.taylor(lambda y: mp.acos(c0 + y), 0, max_degree + 1)
+        beta0 = coefs[0]
+        ak = [-x for x in coefs[1:]]
+        if any(x <= 0 for x in ak):
+            return None
+        eps = mp.mpf(2) ** (-24 if real == "float" else -53)
+        for deg in range(1, max_degree + 1):
+            if ak[deg] * y_top ** (deg + 1) <= mp.mpf("1e-3") * eps * beta0 / 2:
+                break
+        else:
+            return None
+        ft = np.float32 if real == "float" else np.float64
+        hi = float(ft(float(beta0)))
+        lo = float(beta0 - hi)
+        return hi, lo, [float(x) for x in ak[:deg]], float(ky)
+
+
+def _stage0_fun(model: Model, name: str, fields, real: str | None = None, p_top: float | None = None) -> ca.Function:
+    """Stage 0 as CasADi gives it the emitter; with ``real`` and the top of stage 0's range ``p_top``,
+    beta by :func:`beta_series` where it fits."""
     p = ca.SX.sym("p")
-    return ca.Function(f"{name}_s0", [p], _select(model.stage0(p), fields), ["p"], list(fields))
+    out = model.stage0(p)
+    if real is not None and p_top is not None and "beta" in fields:
+        ser = _beta_series(model, real, p_top, 16)
+        if ser is not None:
+            hi, lo, ak, ky = ser
+            y = ky * p
+            t = ak[-1]
+            for x in reversed(ak[:-1]):
+                t = x + y * t
+            out["beta"] = hi + (lo - y * t)
+    return ca.Function(f"{name}_s0", [p], _select(out, fields), ["p"], list(fields))
+
+
+def stage0_top(scene, model: Model) -> float:
+    """The largest pressure stage 0 is evaluated at: min(P_c, p_max)."""
+    return min(model.const.P_c, scene.range.p_max)
 
 
 def evaluate(tier: Tier, model: Model, p: np.ndarray) -> dict[str, np.ndarray]:

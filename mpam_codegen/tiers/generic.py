@@ -7,7 +7,7 @@ import casadi as ca
 
 from ..physics.model import Model
 from ..spec import Scene
-from .base import Tier, _select, _stage0_fun
+from .base import Tier, _select, _stage0_fun, s1_names, stage0_top
 from .newton import Guess, branch_polynomial
 
 class GenericTier(Tier):
@@ -22,7 +22,7 @@ class GenericTier(Tier):
 
 def generic_tier(scene: Scene, model: Model) -> Tier:
     name, fields = scene.name, scene.outputs.fields
-    s0 = _stage0_fun(model, name, fields)
+    s0 = _stage0_fun(model, name, fields, scene.target.real, stage0_top(scene, model))
     if not model.has_contact:
         return GenericTier("generic", fields, s0, None, None, {})
     a, c = model.act, model.const
@@ -74,7 +74,7 @@ def generic_tier(scene: Scene, model: Model) -> Tier:
         "ddl_dp": -a.l0 * a.k1 * ca.sin(b) / c.cos_alpha * dbeta,
         "dbeta_dp": dbeta,
     }
-    s1 = ca.Function(f"{name}_s1", [pm], _select(out, fields), ["p"], list(fields))
+    s1 = ca.Function(f"{name}_s1", [pm], _select(out, s1_names(scene)), ["p"], s1_names(scene))
     inv1 = None
     if scene.outputs.inverse:
         dl = ca.SX.sym("dl")

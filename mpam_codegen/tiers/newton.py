@@ -15,7 +15,7 @@ from ..physics import derivation as dv
 from ..physics.model import Model
 from ..spec import Scene
 from ..targets.avr.cost import CYCLES as AVR_CYCLES
-from .base import Tier, _select, _stage0_fun
+from .base import Tier, _select, _stage0_fun, s1_names, stage0_top
 
 @dataclass(frozen=True)
 class BranchPolynomial:
@@ -302,7 +302,7 @@ class NewtonTier(Tier):
 
 def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
     name, fields = scene.name, scene.outputs.fields
-    s0 = _stage0_fun(model, name, fields)
+    s0 = _stage0_fun(model, name, fields, scene.target.real, stage0_top(scene, model))
     if not model.has_contact:
         return NewtonTier("newton", fields, s0, None, None, {"iterations": 0})
     bp = branch_polynomial(model)
@@ -313,7 +313,8 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
     info.update({"degree": len(bp.A) - 1, "guess": guess, "iterations": iters})
     p = ca.SX.sym("p")
     v = newton_solve_sx(model, bp, p, iters, guess)
-    s1 = ca.Function(f"{name}_s1", [p], _select(_newton_outputs(model, bp, v, p), fields), ["p"], list(fields))
+    s1 = ca.Function(f"{name}_s1", [p], _select(_newton_outputs(model, bp, v, p), s1_names(scene)), ["p"],
+                     s1_names(scene))
     inv1 = None
     if scene.outputs.inverse:
         dl = ca.SX.sym("dl")

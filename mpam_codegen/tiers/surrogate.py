@@ -1,25 +1,26 @@
 """The ``surrogate`` tier's contact stage: piecewise polynomials fitted over the scene's own range.
 
-Stage 1 covers [max(P_c, p_min), p_max] (the kink at P_c is a piece boundary,
-stage 0 stays closed form).  The interval is cut into K equal pieces; on each,
-with x in [0, 1) the local coordinate, every field is a polynomial of degree n:
+Stage 1 covers [P_C, p_max] (P_C as the C has it: P_c rounded up to the real type; or p_min when
+that is above; the kink at P_c is where stage 0 ends).  For each field the interval is cut into
+K equal pieces; on each, with u in [0, 1) the local coordinate, the field is a polynomial of
+degree n, fitted to the mpmath reference:
 
-* a field with a derivative among the outputs (dl with ddl_dp, beta with
-  dbeta_dp) is fitted through its derivative: the derivative is the Chebyshev
-  interpolant of degree n - 1 of the reference dl/dP (or dbeta/dP) at n
-  Chebyshev points of the piece, and the value its integral, matched to the
-  reference value at the piece's midpoint.  So the Jacobian is exactly the
-  derivative of the value the code returns, and it is as accurate as a direct
-  fit of the derivative (differentiating a fit of the value would lose a
-  factor ~n);
-* dr and p_o are Chebyshev interpolants of degree n at n + 1 points.
+* every field is fitted on its own, the derivatives ddl_dp and dbeta_dp too (a fit of the
+  reference's derivative, not the derivative of the value's fit: the emitted value then could
+  not also meet its neighbour to an ulp at every knot, see docs/verify.md);
+* the pieces meet: each starts with exactly the value the previous one ends with *as the C
+  evaluates it* (its coefficients rounded to the real type, Horner in the real type at u = 1)
+  and ends on the reference's value at its right knot, the rest of the polynomial a least-squares
+  fit to the reference at Chebyshev points of the piece; so there is no jump at any knot and the
+  rounding does not accumulate from piece to piece.  The first piece starts from stage 0's own
+  emitted value just below P_C plus the reference's change to P_C (when the pipeline gives it),
+  so the emitted code neither jumps nor turns at P_C.
 
-K and n are chosen at build time, cheapest first by an AVR cost estimate,
-such that the fit's own normalized error (checked against the double model
-on a dense grid, 20,001 points) stays below a quarter of the scene's
-max_error (the rest is left for float rounding).  The coefficients are then
-computed from the mpmath reference at the fit's nodes, converted to monomials
-in u, and emitted as a table that lives in program memory on the AVR.
+K and n are chosen at build time, cheapest first by an AVR cost estimate, such that the fit's
+own normalized error (checked against the double model on a dense grid, 20,001 points) stays
+below a quarter of the scene's max_error (the rest is left for float rounding).  The
+coefficients are then computed from the mpmath reference and emitted as a table that lives in
+program memory on the AVR.
 
 A narrower range buys fewer pieces: the fit only has to hold where the
 controller will ask (the C clamps to the range).
@@ -33,9 +34,9 @@ import numpy as np
 from numpy.polynomial import chebyshev as cheb
 
 from ..physics import reference
-from ..physics.model import Model
+from ..physics.model import Model, round_up
 from ..spec import Scene
-from .base import Tier, _stage0_fun
+from .base import Tier, _stage0_fun, stage0_top
 from .newton import newton_tier
 
 #: value field -> its derivative field
@@ -79,50 +80,97 @@ class PiecewiseFit:
         return v, d * self.scale
 
 
-def _nodes(m: int) -> np.ndarray:
-    return np.cos(np.pi * (np.arange(m) + 0.5) / m)[::-1]
+def _nodes01(m: int) -> np.ndarray:
+    """m Chebyshev points in (0, 1), ascending."""
+    return (1 - np.cos(np.pi * (np.arange(m) + 0.5) / m)) / 2
 
 
-def _fit_pieces(K: int, n: int, a: float, b: float, fld: str, deriv: str | None, values) -> list[np.ndarray]:
-    """Chebyshev coefficients (in u) per piece; ``values(pressures) -> dict of arrays``."""
+_P = np.polynomial.Polynomial
+
+
+def _bubbles(n: int) -> list:
+    """The free part of a piece: u (1-u) T_k(2u-1), k < n - 1 (zero at both ends)."""
+    w = _P([0, 1]) * _P([1, -1])
+    return [w * np.polynomial.Chebyshev.basis(k, domain=[0, 1]).convert(kind=_P) for k in range(n - 1)]
+
+
+def _piece(n: int, c0: float, F1: float, u, data) -> np.ndarray:
+    """Monomial coefficients in u of one piece of degree n: V(0) = c0 exactly, V(1) = F1, and
+    u (1-u) Q(u) fitted by least squares to ``data`` at the points ``u``."""
+    base = _P([c0, F1 - c0])
+    bs = _bubbles(n)
+    poly = base
+    if bs:
+        q, *_ = np.linalg.lstsq(np.column_stack([b(u) for b in bs]), np.asarray(data, float) - base(u), rcond=None)
+        for qk, b in zip(q, bs):
+            poly = poly + qk * b
+    c = np.zeros(n + 1)
+    c[: len(poly.coef)] = poly.coef[: n + 1]
+    c[0] = c0
+    return c
+
+
+def _horner_real(row, u, ft):
+    """The value of one piece in the real type ``ft``, exactly as the emitted C computes it."""
+    u = ft(u)
+    n = len(row) - 1
+    v = ft(row[n])
+    for i in range(n - 1, -1, -1):
+        v = ft(v * u + ft(row[i]))
+    return v
+
+
+def _samples(K: int, n: int, a: float, b: float, fld: str, values):
+    """Knot values and interior data (Chebyshev points) of every piece, from ``values(pressures)``."""
     h = (b - a) / K
+    u = _nodes01(n + 3)
+    knots = a + np.arange(K + 1) * h
+    inner = np.concatenate([a + (j + u) * h for j in range(K)])
+    r = values(np.concatenate([knots, inner]))
+    F = np.asarray(r[fld][: K + 1], float)
+    data = np.asarray(r[fld][K + 1:], float).reshape(K, len(u))
+    return u, F, data
+
+
+def _fit_pieces(K: int, n: int, a: float, b: float, fld: str, values, real: str | None = None,
+                start: float | None = None) -> list[np.ndarray]:
+    """Monomial coefficients (in u in [0, 1)) per piece.
+
+    ``real`` None: in double, neighbours sharing the reference's value at each knot (for choosing K
+    and n).  ``real`` "float" / "double": rounded to the real type piece by piece from the first,
+    each starting exactly where the previous one ends in the emitted arithmetic (see the module's
+    doc).  ``start``: the first piece's value (default: the reference at a).
+    """
+    u, F, data = _samples(K, n, a, b, fld, values)
+    ft = {"float": np.float32, "double": np.float64}.get(real)
+    c0 = F[0] if start is None else start
+    if ft is not None:
+        c0 = float(ft(c0))
     out = []
-    if deriv:
-        xs = _nodes(n)
-        ps = np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)] + [a + (np.arange(K) + 0.5) * h])
-        r = values(ps)
-        dv = r[deriv][: K * n].reshape(K, n)
-        mids = r[fld][K * n:]
-        for j in range(K):
-            cd = cheb.chebfit(xs, dv[j] * h / 2, n - 1)
-            cv = cheb.chebint(cd)
-            cv[0] += mids[j] - cheb.chebval(0.0, cv)
-            out.append(cv)
-    else:
-        xs = _nodes(n + 1)
-        ps = np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)])
-        f = values(ps)[fld].reshape(K, n + 1)
-        for j in range(K):
-            out.append(cheb.chebfit(xs, f[j], n))
+    for j in range(K):
+        c = _piece(n, c0, F[j + 1], u, data[j])
+        if ft is None:
+            out.append(c)
+            c0 = F[j + 1]
+            continue
+        row = np.array([float(ft(x)) for x in c])
+        row[0] = c0
+        out.append(row)
+        c0 = float(_horner_real(row, 1.0, ft))
     return out
 
 
-def _errors(cs, K, n, a, b, fld, deriv, dense, ref) -> float:
+def _errors(cs, K, n, a, b, fld, dense, ref) -> float:
+    """The fit's own normalized error on the dense grid."""
     h = (b - a) / K
     y = (dense - a) / h
     k = np.clip(y.astype(int), 0, K - 1)
-    u = 2 * (y - k) - 1
-    val = np.empty_like(dense)
-    der = np.empty_like(dense)
-    for j in range(K):
-        sel = k == j
-        val[sel] = cheb.chebval(u[sel], cs[j])
-        if deriv:
-            der[sel] = cheb.chebval(u[sel], cheb.chebder(cs[j])) * 2 / h
-    e = reference.normalized_error(val, ref[fld])
-    if deriv:
-        e = max(e, reference.normalized_error(der, ref[deriv]))
-    return e
+    u = y - k
+    C = np.array(cs)[k]
+    val = C[:, n].copy()
+    for i in range(n - 1, -1, -1):
+        val = val * u + C[:, i]
+    return reference.normalized_error(val, ref[fld])
 
 
 def _cost(K: int, n: int, deriv: bool) -> float:
@@ -131,24 +179,31 @@ def _cost(K: int, n: int, deriv: bool) -> float:
 
 
 def plan(scene: Scene, model: Model) -> list[tuple[str, str | None]]:
-    """Which (value field, derivative field) pairs the scene's outputs need."""
-    want = scene.outputs.fields
-    pairs = []
-    for f in ("dl", "beta"):
-        d = DERIV[f]
-        if f in want or d in want:
-            pairs.append((f, d if d in want else None))
-    for f in ("dr", "p_o"):
-        if f in want:
-            pairs.append((f, None))
-    return pairs
+    """The fields the contact stage fits, each on its own: the scene's, and dl for the inverse's search."""
+    want = list(scene.outputs.fields)
+    if scene.outputs.inverse and "dl" not in want:
+        want.append("dl")
+    return [(f, None) for f in ("dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp") if f in want]
 
 
-def fit_scene(scene: Scene, model: Model, budget: float | None = None) -> list[PiecewiseFit]:
-    """Choose K, n per field and fit the coefficients from the mpmath reference."""
+def interval(scene: Scene, model: Model) -> tuple[float, float]:
+    """The contact stage's interval: from P_C as the C has it (P_c rounded up to the real type: the
+    first piece starts at u = 0 exactly there) or p_min, to p_max."""
     c = model.const
-    a = max(c.P_c, scene.range.p_min)
-    b = scene.range.p_max
+    real = scene.target.real
+    pc = float(round_up(c.P_c, np.float32)) if real == "float" else c.P_c
+    lo = float(np.float32(scene.range.p_min)) if real == "float" else scene.range.p_min
+    return max(pc, lo), scene.range.p_max
+
+
+def fit_scene(scene: Scene, model: Model, budget: float | None = None,
+              start: dict | None = None) -> list[PiecewiseFit]:
+    """Choose K, n per field and fit the coefficients from the mpmath reference.
+
+    ``start``: per field, the value its first piece starts from
+    (:func:`mpam_codegen.check.accuracy.contact_start`); default the reference at P_C.
+    """
+    a, b = interval(scene, model)
     if not (model.has_contact and b > a):
         return []
     budget = (scene.target.max_error if budget is None else budget) * SAFETY
@@ -156,17 +211,17 @@ def fit_scene(scene: Scene, model: Model, budget: float | None = None) -> list[P
     dense = np.linspace(a, b, 20001)
     ref_dense = model.forward(dense)
     fits = []
-    for fld, deriv in plan(scene, model):
+    for fld, _ in plan(scene, model):
         best = None
         for n in N_CHOICES:
             for K in K_CHOICES:
                 if K * (n + 1) * real_bytes > MAX_TABLE_BYTES:
                     break
-                if best is not None and _cost(K, n, deriv is not None) >= best[0]:
+                if best is not None and _cost(K, n, False) >= best[0]:
                     continue
-                cs = _fit_pieces(K, n, a, b, fld, deriv, model.forward)
-                if _errors(cs, K, n, a, b, fld, deriv, dense, ref_dense) <= budget:
-                    best = (_cost(K, n, deriv is not None), K, n)
+                cs = _fit_pieces(K, n, a, b, fld, model.forward)
+                if _errors(cs, K, n, a, b, fld, dense, ref_dense) <= budget:
+                    best = (_cost(K, n, False), K, n)
                     break
         if best is None:
             raise ValueError(
@@ -174,15 +229,10 @@ def fit_scene(scene: Scene, model: Model, budget: float | None = None) -> list[P
                 f"tier's {fld}: no K <= {K_CHOICES[-1]} pieces of degree n <= {N_CHOICES[-1]} within "
                 f"{MAX_TABLE_BYTES} bytes of table meets it; use tier = \"newton\"")
         _, K, n = best
-        # final coefficients from the high-precision reference at the same nodes
-        cs = _fit_pieces(K, n, a, b, fld, deriv, lambda ps: reference.forward(model.act, ps))
-        mono = []
-        for cv in cs:
-            # Chebyshev in t in [-1, 1] -> monomials in x = (t + 1) / 2 in [0, 1): the C skips the affine map
-            pm = np.polynomial.Polynomial(cheb.cheb2poly(cv))(np.polynomial.Polynomial([-1.0, 2.0])).coef
-            pm = np.concatenate([pm, np.zeros(n + 1 - len(pm))])
-            mono.append(tuple(float(x) for x in pm))
-        fits.append(PiecewiseFit(fld, deriv, K, n, a, b, tuple(mono)))
+        # final coefficients from the high-precision reference, rounded piece by piece
+        cs = _fit_pieces(K, n, a, b, fld, lambda ps: reference.forward(model.act, ps), scene.target.real,
+                         (start or {}).get(fld))
+        fits.append(PiecewiseFit(fld, None, K, n, a, b, tuple(tuple(float(x) for x in row) for row in cs)))
     return fits
 
 
@@ -190,15 +240,14 @@ class SurrogateTier(Tier):
     """The ``surrogate`` tier's data: stage 0 and the inverse as CasADi functions, stage 1 as ``s1_fits``."""
 
     def describe(self) -> str:
-        pieces = ", ".join(f"{f.field}{'+' + f.deriv if f.deriv else ''} {f.K} pieces x degree {f.n}"
-                           for f in self.s1_fits or [])
+        pieces = ", ".join(f"{f.field} {f.K} pieces x degree {f.n}" for f in self.s1_fits or [])
         return f"{self.name} (contact stage: {pieces}; coefficients in program memory on the AVR)"
 
 
-def surrogate_tier(scene: Scene, model: Model) -> Tier:
+def surrogate_tier(scene: Scene, model: Model, start: dict | None = None) -> Tier:
     """Stage 0 closed form, stage 1 piecewise polynomials (this module), inverse explicit."""
     base = newton_tier(scene, model, iters=0) if model.has_contact else None
-    s0 = _stage0_fun(model, scene.name, scene.outputs.fields)
-    fits = fit_scene(scene, model)
+    s0 = _stage0_fun(model, scene.name, scene.outputs.fields, scene.target.real, stage0_top(scene, model))
+    fits = fit_scene(scene, model, start=start)
     info = {"pieces": {f.field: (f.K, f.n) for f in fits}}
     return SurrogateTier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)

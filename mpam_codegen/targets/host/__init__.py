@@ -200,7 +200,7 @@ def build_bench(scene_name: str, gen_dir: Path, out_dir: Path, *, timeout: float
 
 
 def build_sweep(scene_name: str, gen_dir: Path, ref_name: str, ref_dir: Path, out_dir: Path, *,
-                timeout: float = 300.0) -> Path:
+                timeout: float = 300.0, defines: Sequence[str] = ()) -> Path:
     """Compile ``targets/host/sweep.c`` against a float scene and its double reference build.
 
     ``gen_dir/<scene_name>.{h,c}`` and ``ref_dir/<ref_name>.{h,c}`` are linked into one
@@ -213,7 +213,7 @@ def build_sweep(scene_name: str, gen_dir: Path, ref_name: str, ref_dir: Path, ou
     exe.parent.mkdir(parents=True, exist_ok=True)
     exe.unlink(missing_ok=True)
     t = TARGET
-    args = [*t.flags(), f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}", f"-DREF={ref_name}",
+    args = [*t.flags(), *defines, f"-DSCENE={scene_name}", f"-DSCENE_UC={scene_name.upper()}", f"-DREF={ref_name}",
             f"-DREF_UC={ref_name.upper()}", "-include", str(header), "-include", str(rheader), "-o", str(exe),
             str(t.folder / "sweep.c"), str(source), str(rsource), *t.ldflags, *t.ldlibs]
     what = f"building the exhaustive sweep for scene {scene_name!r}"

@@ -9,15 +9,17 @@
  *       -include <gen>/<name>.h -include <refgen>/<ref>.h \
  *       sweep.c <gen>/<name>.c <refgen>/<ref>.c -lm -o sweep_<name>
  *
- * The reference build has every field and an inverse (the pipeline emits it so).
+ * The reference build has every field (the pipeline emits it so, without an inverse).
  *
  * Usage:
  *   sweep_<name> f <k_lo> <k_hi> <stride> <rt_abs>
  *       Forward over the float pressures with order keys k_lo, k_lo + stride, ... and always
  *       k_hi (see key() below; for non-negative floats the key is the bit pattern).
- *       rt_abs: the round trip's budget in m (a failure is counted above it).
- *   sweep_<name> i <k_lo> <k_hi> <stride>
- *       Inverse over the float displacements with keys k_lo .. k_hi (same conventions).
+ *       rt_abs: the round trip's budget in m (a failure is counted above it).  An optional sixth
+ *       argument N prints the first N monotonicity violations as "v <field> <p> <prev> <y> <prev ref> <ref>".
+ *   sweep_<name> i <k_lo> <k_hi> <stride> <contact>
+ *       Inverse over the float displacements with keys k_lo .. k_hi (same conventions); contact is
+ *       +1 when the forward's dl rises with p in contact, -1 when it falls (see inv_sweep).
  *   A chunk that is not the first of its range is run with a leading '+' on the mode
  *   ("+f", "+i") and k_lo = the previous chunk's k_hi: its first input then only seeds the
  *   monotonicity check and is not counted, so abutting chunks check every consecutive pair.
@@ -31,7 +33,7 @@
  *   mono <field> <violations> <worst, in ulp of the field> <input at the worst>
  *   rt <inverse not OK> <over rt_abs> <max |dl' - dl|> <input at the max>
  *   dl <min dl> <input> <max dl> <input>
- *   (inverse mode)  inv <violations> <worst ulp> <input at the worst> <max |p - p_ref|> <input>
+ *   (inverse mode)  inv <violations> <worst ulp> <input at the worst>
  *   end
  *
  * Monotonicity: for dl and beta (forward) and p(dl) (inverse), the float output of a pair of
@@ -122,12 +124,12 @@ static int sgn(double x)
 
 static void usage(const char *prog)
 {
-    fprintf(stderr, "usage: %s f|+f K_LO K_HI STRIDE RT_ABS  |  %s i|+i K_LO K_HI STRIDE\n", prog, prog);
+    fprintf(stderr, "usage: %s f|+f K_LO K_HI STRIDE RT_ABS [N]  |  %s i|+i K_LO K_HI STRIDE CONTACT\n", prog, prog);
     exit(2);
 }
 
 /* ----------------------------------------------------------------------------- forward */
-static int fwd_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride, double rt_abs)
+static int fwd_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride, double rt_abs, long show)
 {
     int mono_idx[2], mono_der[2], nmono = 0, i, have_prev = 0;
     double max_err[NF], max_ref[NF], arg_err[NF];
@@ -235,6 +237,8 @@ static int fwd_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride, double 
                     want = sgn(prev_der[mono_der[j]]);
                 if (kd != 0 && (kd > 0 ? 1 : -1) != want) {
                     long long a = kd < 0 ? -kd : kd;
+                    if (show-- > 0)
+                        printf("v %s %a %a %a %a %a\n", names[f], pd, (double)pv[f], (double)v[f], prv[f], rv[f]);
                     ++mono_n[j];
                     if (a > mono_worst[j]) {
                         mono_worst[j] = a;
@@ -272,40 +276,37 @@ static int fwd_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride, double 
 }
 
 /* ----------------------------------------------------------------------------- inverse */
-static int inv_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride)
+/* contact: +1 when the forward's dl rises with p in contact (alpha above the lock), -1 when it falls.
+ * A pair of consecutive displacements whose pressures both lie before contact must not move p
+ * down, both in contact must move it (or not) in the contact's direction; a pair across the
+ * switch from one branch to the other (the lowest pressure changes branch) is not compared. */
+static int inv_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride, int contact)
 {
 #if U(_HAS_INVERSE)
     long long n = 0, n_status = 0, n_nonfinite = 0, viol = 0, worst = 0;
-    double at_status = 0, at_nonfinite = 0, at_worst = 0, perr = 0, perr_at = 0, prev_ref = 0;
+    double at_status = 0, at_nonfinite = 0, at_worst = 0;
     float prev = 0;
     int have_prev = 0;
-    int64_t k;
+    int64_t k, kc = key(U(_P_C));
     for (k = lo;; k += stride) {
         float dl, p = 0;
-        double pr = 0;
         int st, first;
         if (k > hi)
             k = hi;
         dl = from_key(k);
         first = seeded && k == lo;
         st = S(_inverse)(dl, &p);
-        (void)R(_inverse)((double)dl, &pr);
         if (!first) {
-            double e;
             ++n;
             if (st != U(_OK) && n_status++ == 0)
                 at_status = (double)dl;
             if (!finite_bits(p) && n_nonfinite++ == 0)
                 at_nonfinite = (double)dl;
-            e = fabs((double)p - pr);
-            if (e > perr) {
-                perr = e;
-                perr_at = (double)dl;
-            }
         }
         if (have_prev) {
             long long kd = (long long)(key(p) - key(prev));
-            int want = sgn(pr - prev_ref);
+            int c0 = key(prev) >= kc, c1 = key(p) >= kc;
+            int want = c0 != c1 ? 0 : (c1 ? contact : 1);
             if (kd != 0 && want != 0 && (kd > 0 ? 1 : -1) != want) {
                 long long a = kd < 0 ? -kd : kd;
                 ++viol;
@@ -316,7 +317,6 @@ static int inv_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride)
             }
         }
         prev = p;
-        prev_ref = pr;
         have_prev = 1;
         if (k == hi)
             break;
@@ -324,7 +324,7 @@ static int inv_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride)
     printf("n %lld\n", n);
     printf("status %lld %a\n", n_status, at_status);
     printf("nonfinite %lld %a\n", n_nonfinite, at_nonfinite);
-    printf("inv %lld %lld %a %a %a\n", viol, worst, at_worst, perr, perr_at);
+    printf("inv %lld %lld %a\n", viol, worst, at_worst);
     puts("end");
     return 0;
 #else
@@ -332,6 +332,7 @@ static int inv_sweep(int seeded, int64_t lo, int64_t hi, int64_t stride)
     (void)lo;
     (void)hi;
     (void)stride;
+    (void)contact;
     puts("n 0");
     puts("end");
     return 0;
@@ -521,10 +522,10 @@ int main(int argc, char **argv)
     stride = strtoll(argv[4], NULL, 10);
     if (stride < 1 || hi < lo)
         usage(argv[0]);
-    if (strcmp(mode, "f") == 0 && argc == 6)
-        return fwd_sweep(seeded, lo, hi, stride, strtod(argv[5], NULL));
-    if (strcmp(mode, "i") == 0 && argc == 5)
-        return inv_sweep(seeded, lo, hi, stride);
+    if (strcmp(mode, "f") == 0 && (argc == 6 || argc == 7))
+        return fwd_sweep(seeded, lo, hi, stride, strtod(argv[5], NULL), argc == 7 ? strtol(argv[6], NULL, 10) : 0);
+    if (strcmp(mode, "i") == 0 && argc == 6)
+        return inv_sweep(seeded, lo, hi, stride, (int)strtol(argv[5], NULL, 10));
     usage(argv[0]);
     return 2;
 #endif
