@@ -167,7 +167,9 @@ def test_build_twice_is_byte_identical(tmp_path, monkeypatch):
 
     The build cache (if the package has one) is bypassed, so both builds really run."""
     monkeypatch.setattr(build, "_build_cache_dir", lambda: None, raising=False)
-    sc = H.variant("ship", "generic", "float").changed(name="c_twice")
+    monkeypatch.setenv("MPAM_CODEGEN_SWEEP_CACHE", "off")  # the exhaustive sweep of every float runs twice too
+    # a narrow range across P_c: the build sweeps every float of it (4.6 million, seconds with the generic tier)
+    sc = H.variant("ship", "generic", "float").changed("range", p_min=55e3, p_max=70e3).changed(name="c_twice")
     for d in ("a", "b"):
         build.build_scene(sc, tmp_path / d, log=lambda s: None)
     for suffix in (".h", ".c"):

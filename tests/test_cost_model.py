@@ -127,8 +127,11 @@ def test_model_within_15_percent_of_simavr(key, measured):
     bad = [f"{r['tier']}: model {r['model']:.0f}, simavr {r['measured']} ({100 * _dev(r['model'], r['measured']):+.1f} %)"
            for r in rows if abs(_dev(r["model"], r["measured"])) > TOL]
     assert not bad, f"{key}: forward worst case off by more than {TOL:.0%}: " + "; ".join(bad)
+    # the inverse's search brackets the answer in a window sized for a forward that meets max_error
+    # (emit.actuator.search_window): a candidate over the budget takes doubling steps the model does not count
     bad = [f"{r['tier']}: model {r['inv_model']:.0f}, simavr {r['inv_measured']}"
-           for r in rows if r["inv_model"] is not None and abs(_dev(r["inv_model"], r["inv_measured"])) > TOL]
+           for r in rows if r["inv_model"] is not None and r["eligible"]
+           and abs(_dev(r["inv_model"], r["inv_measured"])) > TOL]
     assert not bad, f"{key}: inverse worst case off by more than {TOL:.0%}: " + "; ".join(bad)
 
 

@@ -8,10 +8,8 @@ same dl:
 
 * newton, generic: bit for bit (the dl expression is the same CasADi graph, fewer outputs
   only drop the other expressions; float operations in the same order give the same bits);
-* surrogate: the fit is per field, but dl is fitted *through its derivative* when ddl_dp is
-  among the outputs (the value is the integral of a Chebyshev fit of ddl_dp) and directly
-  (a Chebyshev interpolant of dl) when it is not, so the two dl tables differ: the values
-  agree to the fit's accuracy, both within max_error of the mpmath reference.
+* surrogate: every field has its own table (the derivatives too: docs/tiers.md), so the dl-only
+  scene's dl table is the full scene's, and its dl is the same bit for bit as well.
 
 The scene's [range] drives the surrogate fit and the generated range checks: a narrower
 range gives fewer pieces (read from the header's tier line), and P_MIN / P_MAX / DL_MIN /
@@ -116,9 +114,10 @@ def test_dl_only_source_has_no_other_work(tier, emitted):
     full = _strip(emitted(tier)["full"][1].source)
     assert f"{emitted(tier)['full'][0].name}_inverse" in full  # the checks are not vacuous
     if tier == "surrogate":
-        # one table, the dl fit's; the full scene has one per fitted field
+        # one table, the dl fit's; the full scene has one per field
         tables = r"static const \w+ \w+_sur_(\w+)\["
-        assert re.findall(tables, code) == ["dl"] and re.findall(tables, full) == ["dl", "beta", "dr", "p_o"]
+        assert re.findall(tables, code) == ["dl"]
+        assert re.findall(tables, full) == ["dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp"]
 
 
 @pytest.mark.parametrize("tier", TIER_NAMES)
@@ -142,15 +141,9 @@ def test_dl_only_gives_the_same_dl(tier, on_avr):
     b = np.array([x["dl"] for x in r["dl"]["rows"]], dtype=F32)
     assert [x["status"] for x in r["dl"]["rows"]] == [x["status"] for x in r["full"]["rows"]]
     assert [x["stage"] for x in r["dl"]["rows"]] == [x["stage"] for x in r["full"]["rows"]]
-    if tier == "surrogate":
-        # dl fitted directly vs through ddl_dp: different tables, both within budget of the reference
-        ref = reference.forward(load("mpam60").actuator, r["p"])["dl"]
-        ea, eb = reference.normalized_error(a, ref), reference.normalized_error(b, ref)
-        print(f"\nsurrogate dl: full scene {ea:.2e}, dl-only {eb:.2e} (normalized, vs mpmath)")
-        assert ea <= MAX_ERROR and eb <= MAX_ERROR
-        assert reference.normalized_error(b, a) <= 2 * MAX_ERROR
-    else:
-        assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), f"{tier}: dl differs bitwise"
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), f"{tier}: dl differs bitwise"
+    ref = reference.forward(load("mpam60").actuator, r["p"])["dl"]
+    assert reference.normalized_error(b, ref) <= MAX_ERROR
 
 
 def _pieces(header: str) -> dict[str, tuple[int, int]]:
@@ -170,9 +163,8 @@ def test_narrower_range_gives_fewer_pieces_and_matching_macros(tmp_path, emitted
     """The fit holds only where the controller asks: over a narrower range each field's fit is cheaper.
 
     The surrogate picks the cheapest (degree, pieces) per field by its AVR cost estimate, lowest
-    degree first: at an equal degree a narrower range needs fewer pieces (the dl-only scenes: 48 ->
-    16 pieces of degree 2); for the full scene it buys a lower degree instead (dl+ddl_dp: degree 3 ->
-    2, fewer multiplications per call) at the price of more, narrower pieces in flash.
+    degree first: at an equal degree a narrower range needs fewer pieces (the dl-only scenes), and
+    no field's fit is dearer over the narrower range.
     """
     wide, wide_dl = emitted("surrogate")["full"][0], emitted("surrogate")["dl"][0]  # p_max = 800 kPa
     narrow = wide.changed("range", p_max=300e3).changed(name="on_narrow")
@@ -185,7 +177,7 @@ def test_narrower_range_gives_fewer_pieces_and_matching_macros(tmp_path, emitted
     pw, pn = _pieces(em["on_wide"].header), _pieces(em["on_narrow"].header)
     dw, dn = _pieces(em["on_wide_dl"].header)["dl"], _pieces(em["on_narrow_dl"].header)["dl"]
     print(f"\nsurrogate (degree, pieces), p_max 800 kPa: {pw}, dl only {dw}; p_max 300 kPa: {pn}, dl only {dn}")
-    assert set(pw) == set(pn) == {"dl+ddl_dp", "beta+dbeta_dp", "dr", "p_o"}
+    assert set(pw) == set(pn) == {"dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp"}
     assert dn[0] == dw[0] and dn[1] < dw[1], "same degree: fewer pieces"
     for k in pw:  # never a more expensive fit: a lower degree, or the same degree and no more pieces
         assert pn[k][0] < pw[k][0] or (pn[k][0] == pw[k][0] and pn[k][1] <= pw[k][1]), (k, pw[k], pn[k])

@@ -154,13 +154,25 @@ def fit_kernel(tag, spec):
     return sc, Tier("cal", order, _stage0_fun(MODEL, sc.name, order), None, None, {}, fits)
 
 
-def inverse_kernel(tag):
-    """The inverse wrapper around an almost empty contact-branch inverse p = dl * k."""
+def inverse_kernel(tag, heavy: int = 0, max_error: float | None = None):
+    """The inverse wrapper around a linear contact branch: dl = dl_c + s (p - P_c), its exact inverse as the
+    first guess, so the search takes its fixed number of steps (the window's two ends, the bisection);
+    ``heavy`` multiplications more in the forward (the search's steps cost them each)."""
     sc = BASE.changed("outputs", fields=["dl"], inverse=True).changed(name=f"cal_{tag}")
+    if max_error is not None:  # a narrower search window: fewer steps
+        sc = sc.changed("target", max_error=max_error)
+    ends = MODEL.forward(np.array([PC, 800e3]))["dl"]
+    s_ = float((ends[1] - ends[0]) / (800e3 - PC))
     dl = ca.SX.sym("dl")
-    inv1 = ca.Function(f"{sc.name}_inv1", [dl], [dl * -1e8, dl * 0], ["dl"], ["p", "v"])
+    inv1 = ca.Function(f"{sc.name}_inv1", [dl], [PC + (dl - float(ends[0])) * (1 / s_), dl * 0], ["dl"], ["p", "v"])
     p = ca.SX.sym("p")
-    s1 = ca.Function(f"{sc.name}_s1", [p], [p * 1e-9], ["p"], ["dl"])
+    q = p - PC
+    y = p * (1 / 800e3) + 0.5
+    w = q * 1.0
+    for _ in range(heavy):
+        w = w * y
+    s1 = ca.Function(f"{sc.name}_s1", [p], [float(ends[0]) + s_ * q + 0 * w], ["p"], ["dl"]) if not heavy else \
+        ca.Function(f"{sc.name}_s1", [p], [float(ends[0]) + s_ * q + 1e-30 * w], ["p"], ["dl"])
     return sc, Tier("cal", ("dl",), _stage0_fun(MODEL, sc.name, ("dl",)), s1, inv1, {})
 
 
@@ -174,11 +186,18 @@ def kernels():
         out.append(fit_kernel(f"fit{n}", [("dr", None, 16, n)]))
         out.append(fit_kernel(f"fit{n}d", [("dl", "ddl_dp", 16, n)]))
     out.append(fit_kernel("fit3d_k64", [("dl", "ddl_dp", 64, 3)]))
-    out.append(fit_kernel("fit_same_k", [("dl", "ddl_dp", 32, 3), ("beta", "dbeta_dp", 32, 3)]))
-    out.append(fit_kernel("fit_other_k", [("dl", "ddl_dp", 32, 3), ("beta", "dbeta_dp", 48, 3)]))
+    out.append(fit_kernel("fit_same_k", [("dl", None, 32, 3), ("beta", None, 32, 3)]))
+    out.append(fit_kernel("fit_other_k", [("dl", None, 32, 3), ("beta", None, 48, 3)]))
     out.append(fit_kernel("fit_four", [("dl", "ddl_dp", 64, 3), ("beta", "dbeta_dp", 16, 4), ("dr", None, 16, 2),
                                        ("p_o", None, 24, 2)]))
+    # the tier's own shape: every field its own table, degree 2, pieces of their own
+    out.append(fit_kernel("fit_six", [("dl", None, 48, 2), ("beta", None, 32, 2), ("dr", None, 48, 2),
+                                      ("p_o", None, 48, 2), ("ddl_dp", None, 96, 2), ("dbeta_dp", None, 64, 2)]))
+    out.append(fit_kernel("fit_six3", [("dl", None, 24, 3), ("beta", None, 16, 3), ("dr", None, 24, 3),
+                                       ("p_o", None, 32, 3), ("ddl_dp", None, 48, 3), ("dbeta_dp", None, 32, 3)]))
     out.append(inverse_kernel("inverse"))
+    out.append(inverse_kernel("inverse_mul", heavy=N_OPS))
+    out.append(inverse_kernel("inverse_tight", max_error=2e-9))
     return out
 
 

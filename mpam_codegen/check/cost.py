@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 
+from mpam_codegen.emit.actuator import search_window
 from mpam_codegen.physics.model import Model
 from mpam_codegen.spec import Scene
 from mpam_codegen.targets.avr import cost as avr_cost
@@ -191,19 +192,36 @@ def estimate_forward(scene: Scene, model: Model, tier: Tier, table: dict | None 
     return est
 
 
+def search_evaluations(scene: Scene, model: Model) -> int:
+    """The contact branch's search: the forward's dl at both ends of the window, then the bisection
+    (``actuator_inverse.c.j2``), when the answer lies in the window (it does when the forward meets
+    max_error: :func:`mpam_codegen.emit.actuator.search_window`)."""
+    return 2 + (2 * search_window(scene, model)).bit_length() - 1
+
+
+def dl1_counts(tier: Tier) -> Counter:
+    """One evaluation of the contact stage for dl alone (the search's ``<name>_dl1``): the surrogate
+    evaluates the dl table only (the others are skipped), a CasADi stage computes everything."""
+    if tier.s1_fits:
+        return fits_counts([f for f in tier.s1_fits if f.field == "dl"])
+    return op_counts(tier.s1)
+
+
 def inverse_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
-    """Operation counts of each piece's path of ``<name>_inverse`` (``emit.actuator._inverse_c``)."""
+    """Operation counts of each piece's path of ``<name>_inverse`` (``actuator_inverse.c.j2``)."""
     if not scene.outputs.inverse:
         return {}
     use_s0, use_s1 = _stages_used(scene, model, tier)
     base = Counter({"inverse": 1})
     if use_s0 and use_s1:
-        base["cmp"] += 2  # dl >= lo && dl <= hi of the stage-0 piece
+        base["cmp"] += 2  # the stage-0 piece's range (integer comparisons of order keys, priced as cmp)
     out = {}
     if use_s0:
         out["s0"] = base + Counter({"mul": 1})
     if use_s1 and tier.inv1 is not None:
-        out["s1"] = base + op_counts(tier.inv1)
+        e = search_evaluations(scene, model)
+        step = Counter({"search": 1}) + dl1_counts(tier)
+        out["s1"] = base + op_counts(tier.inv1) + Counter({k: v * e for k, v in step.items()})
     return out
 
 

@@ -54,11 +54,18 @@ REF_TOL = 1e-12
 CHUNKS_PER_WORKER = 6
 #: Seconds between progress lines.
 PROGRESS_EVERY = 10.0
+#: Seconds (on all workers) the inverse's sweep may take: a dearer inverse (a tier whose forward, which
+#: the inverse's search evaluates, is slow: generic) is swept at every n-th float instead.
+INVERSE_BUDGET = 150.0
 #: Bump when the meaning of a cached result changes.
 SWEEP_VERSION = 1
 
 
 def _cache_dir() -> Path | None:
+    """``$MPAM_CODEGEN_CACHE/sweep`` (default ``~/.cache/mpam_codegen/sweep``); ``MPAM_CODEGEN_SWEEP_CACHE=off``
+    (or the whole cache off) sweeps again."""
+    if os.environ.get("MPAM_CODEGEN_SWEEP_CACHE", "") in ("0", "off"):
+        return None
     d = os.environ.get("MPAM_CODEGEN_CACHE", str(Path.home() / ".cache" / "mpam_codegen"))
     return None if d in ("", "0", "off") else Path(d) / "sweep"
 
@@ -362,14 +369,27 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
         jobs = []
         rising = bool(model.has_contact and float(np.diff(model.forward(
             np.array([max(c.P_c, scene.range.p_min), scene.range.p_max]))["dl"])[0]) > 0)
-        for lo, hi in _chunks(ka, kb, nparts, stride0):
+        contact = "1" if rising else "-1"
+        stride_i = stride0
+        probe = max(1, (kb - ka) // 20_000)
+        if probe > stride_i:  # time 20,000 inverses spread over the range: is every n-th float affordable?
+            t1 = time.monotonic()
+            host.run_sweep(exe, ["i", str(ka), str(kb), str(probe), contact])
+            cost = (time.monotonic() - t1) / ((kb - ka) // probe + 1)
+            need = cost * (kb - ka) / stride_i / workers
+            if need > INVERSE_BUDGET:
+                stride_i = max(stride_i, math.ceil(need / INVERSE_BUDGET) * stride_i)
+                log(f"[{name}] the inverse costs {cost * 1e6:.1f} us a call: every {stride_i}th float of "
+                    f"[DL_MIN, DL_MAX] (every one would take {need:.0f} s)")
+        for lo, hi in _chunks(ka, kb, nparts, stride_i):
             seeded = lo != ka
-            jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride0), "1" if rising else "-1"],
-                         (hi - lo) // stride0 + (0 if seeded else 1)))
+            jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride_i), contact],
+                         (hi - lo) // stride_i + (0 if seeded else 1)))
         total = sum(j[2] for j in jobs)
         log(f"[{name}] {what} sweep of the inverse: {total:,} floats in [DL_MIN, DL_MAX] = [{dmin:.9g}, {dmax:.9g}] m ...")
         inv = _parse_inverse(_run_pool(exe, jobs, workers, log, f"[{name}] inverse", total))
         inv["lo"], inv["hi"] = float(np.float32(dmin)), float(np.float32(dmax))
+        inv["stride"] = stride_i
         res.inv = inv
     res.seconds = time.monotonic() - t0
     log(f"[{name}] {what} sweep done in {res.seconds:.0f} s")

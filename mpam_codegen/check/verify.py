@@ -91,8 +91,9 @@ def verify_actuator(scene, gen_dir: Path, work: Path, exhaustive_sweep: bool, lo
                                    n == 0))
         if res.inv is not None:
             i = res.inv
-            rep.checks.append(("p(dl) monotone, status OK (every float in [DL_MIN, DL_MAX])" if res.exhaustive else
-                               f"p(dl) monotone, status OK (1 in {stride0} floats in [DL_MIN, DL_MAX])",
+            si = i.get("stride", stride0)
+            rep.checks.append(("p(dl) monotone, status OK (every float in [DL_MIN, DL_MAX])" if si == 1 else
+                               f"p(dl) monotone, status OK (1 in {si} floats in [DL_MIN, DL_MAX])",
                                f"{i['viol']:,} violations" + (f" (worst {i['worst']} ulp at dl = {i['at']!r})"
                                                               if i["viol"] else "")
                                + f", {i['not_ok']:,} not OK, {i['nonfinite']:,} non-finite",

@@ -46,6 +46,7 @@ class InversePiece:
     key_p_lo: str = ""
     key_p_hi: str = ""
     rising: bool = False  # stage 1: the forward's dl rises with p on this piece (alpha above the lock)
+    window: str = ""  # stage 1: keys either side of the first guess the search brackets first (integer literal)
 
 
 @dataclass(frozen=True)
@@ -207,6 +208,27 @@ def inverse_ends(scene: Scene, model: Model) -> dict[str, tuple[float, float, fl
     return out
 
 
+def search_window(scene: Scene, model: Model) -> int:
+    """Keys either side of the explicit inverse's guess that hold the answer when the forward meets its budget.
+
+    The guess is the exact model's inverse (to a few ulps); the forward's dl may be off by max_error
+    (float; 1e-12 for double) of max |dl|, which moves the answer by that over the smallest |dl/dp|
+    of the contact stage, counted in keys (ulps) at P_C, where they are finest; plus 16 for the
+    guess's own rounding; rounded up to a power of two.  A performance parameter only: an answer
+    outside the window is found all the same (by doubling steps).
+    """
+    c = model.const
+    real = scene.target.real
+    ft = np.float32 if real == "float" else np.float64
+    lo, hi = max(c.P_c, scene.range.p_min), scene.range.p_max
+    r = model.forward(np.linspace(lo, hi, 33))
+    slope = float(np.min(np.abs(r["ddl_dp"])))
+    err = (scene.target.max_error if real == "float" else 1e-12) * float(np.max(np.abs(r["dl"])))
+    ulp = float(np.spacing(ft(_round_up_real(lo, real) if real == "float" else lo)))
+    keys = (err / slope / ulp if slope > 0 else 2.0 ** 24) + 16
+    return int(2 ** min(24, max(4, math.ceil(math.log2(keys)))))
+
+
 def _inverse_data(scene: Scene, model: Model, tier: Tier,
                   dl_ends: dict | None = None) -> tuple[dict, tuple[InversePiece, ...]]:
     """The numbers of <name>_inverse: DL_MIN / DL_MAX, the pressures at the ends, the pieces.
@@ -245,6 +267,7 @@ def _inverse_data(scene: Scene, model: Model, tier: Tier,
             f = tier.inv1
             out.append(InversePiece(1, fn=f.name(), sz_arg=max(f.sz_arg(), 1), sz_res=max(f.sz_res(), 2),
                                     sz_iw=max(f.sz_iw(), 1), sz_w=max(f.sz_w(), 1), rising=dl_phi > dl_plo,
+                                    window=f"{search_window(scene, model)}{'L' if real == 'float' else 'LL'}",
                                     **common))
     nums = {"dl_min_lit": L(dl_min), "dl_max_lit": L(dl_max), "inv_p_at_min": L(p_at_min),
             "inv_p_at_max": L(p_at_max), "key_dl_min": K(dl_min), "key_dl_max": K(dl_max)}

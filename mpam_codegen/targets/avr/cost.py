@@ -19,15 +19,16 @@ the compiler, its flags, the templates or CasADi):
   alignment shift and the tiers' Horner sums see all of that range, tiny terms near the
   contact point; multiplications and divisions by 0.1 .. 10; square roots of 0.1 .. 3; acos
   of -0.95 .. 0.95; ...); surrogate fits of K = 16 .. 64 pieces of degree 2 .. 8 with random
-  coefficients falling off with the order, alone and two or four in one stage (sharing their
-  pieces or not); empty kernels (1 and 6 output fields, one and both stages) and an inverse
-  around an empty contact-branch solve.  37 kernels in all.
+  coefficients falling off with the order, alone and two, four or six in one stage (sharing
+  their pieces or not); empty kernels (1 and 6 output fields, one and both stages) and three
+  inverses around a linear contact branch whose search takes its fixed number of steps (two
+  window widths; one with a dearer forward).  40 kernels in all.
 * Every kernel ran at 24 pressures of the contact stage (72 kPa .. 800 kPa).  The model's own
   operation counts of the kernels (``check.cost.stage_counts`` / ``inverse_counts``) and each
   kernel's cycles *at its dearest input* were solved for these figures by non-negative least
   squares on the relative residuals: a worst-case table.  Every kernel is reproduced within
-  8 % (the addition chain -7.9 %, four surrogate fits in one stage +5.3 %, the rest within
-  5 %).
+  8 % (the empty kernels +7.6 % and -7.8 %, the fabs chain +6.9 %, the addition chain -6.4 %,
+  the comparisons -5.8 %, the rest within 3 %).
 
 So the figures are costs in the emitted code's context (operand set-up and the spills of
 CasADi's work variables included), not the routines' bare cycle counts.
@@ -41,8 +42,11 @@ Classes (``check.cost.OP_CLASS`` maps CasADi's operations onto them):
 ========== ===================================================================
 forward    ``<name>_forward``'s fixed cost: range check, the struct pointers, the
            call of the stage function and its frame, reading the input
-inverse    ``<name>_inverse``'s fixed cost: finiteness and range checks, the call,
-           clamping the result
+inverse    ``<name>_inverse``'s fixed cost: finiteness and range checks on the order key,
+           the call of the explicit first guess
+search     one step of the contact branch's search (``<name>_reached``): the key to a real,
+           the call of the contact stage for dl alone, the comparison; the contact stage's
+           own operations are counted on top (``check.cost.dl1_counts``)
 output     one output field written (``if (res[i]) res[i][0] = x``, the wrapper's
            ``res[i] = &out->field``)
 add        float addition or subtraction (``__addsf3``, ``__subsf3``)
@@ -72,32 +76,33 @@ from __future__ import annotations
 
 #: cycles per operation class (ATmega2560, avr-gcc 5.4 -Os, avr-libc 2.0, simavr 1.6)
 CYCLES: dict[str, float] = {
-    "forward": 155,
-    "inverse": 361,
-    "output": 38,
-    "add": 131,
-    "twice": 92,
+    "forward": 33,
+    "inverse": 30,
+    "search": 104,
+    "output": 35,
+    "add": 132,
+    "twice": 91,
     "mul": 148,
-    "div": 493,
+    "div": 492,
     "neg": 1,
     "fabs": 0,
-    "cmp": 40,
-    "logic": 11,
-    "select": 18,
-    "fminmax": 41,
-    "sqrt": 459,
-    "sin": 1805,
-    "cos": 1809,
-    "asin": 1134,
-    "acos": 2612,
-    "atan": 2683,
-    "atan2": 3037,
-    "exp": 2275,
-    "log": 2491,
-    "sur_locate": 609,
-    "sur_row": 0,
-    "sur_step": 305,
-    "sur_dstep": 256,
+    "cmp": 23,
+    "logic": 24,
+    "select": 32,
+    "fminmax": 40,
+    "sqrt": 456,
+    "sin": 1802,
+    "cos": 1806,
+    "asin": 1133,
+    "acos": 2610,
+    "atan": 2680,
+    "atan2": 3034,
+    "exp": 2274,
+    "log": 2488,
+    "sur_locate": 47,
+    "sur_row": 565,
+    "sur_step": 304,
+    "sur_dstep": 268,
 }
 
 #: what the figures count
