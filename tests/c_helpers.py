@@ -457,6 +457,61 @@ JOB_CONSUMERS = {
     "modified": [("test_c_generated.py", "test_cli_check_fails_on_modified_copy")],
     "unseen": [("test_c_host.py", "test_unseen_scene_through_cli"),
                ("test_c_host.py", "test_unseen_scene_inverse_round_trip")],
+    # issue 10 (tests/test_verify.py): verify on every shipped scene, then two scenes nobody has seen; one
+    # after the other, after the fresh build (whose exhaustive sweeps they find in the cache)
+    "verify_shipped": [("test_verify.py", "test_shipped_scene_passes_verify")],
+    "verify_unseen": [("test_verify.py", "test_unseen_scene_passes_verify")],
+}
+
+#: tests/test_verify.py's scenes nobody has seen: a contracting and an elongating MPAM, float, auto, every
+#: field and the inverse, a controller's range starting above 0 Pa (so the sweep takes seconds)
+UNSEEN10 = {
+    "mpamq52": """\
+# issue 10: a float scene the project has never seen
+name = "mpamq52"
+[actuator]
+model = "force-balance"
+E = 1.2e6
+nu = 0.47
+r_i = 0.28e-3
+r_b = 0.62e-3
+gap = 0.01e-3
+alpha_deg = 33.0
+l0 = 52e-3
+[range]
+p_min = 4e3
+p_max = 700e3
+[outputs]
+fields = ["dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp"]
+inverse = true
+[target]
+real = "float"
+tier = "auto"
+max_error = 2e-6
+""",
+    "mpame63": """\
+# issue 10: a float scene the project has never seen (braid above 54.7 deg: it elongates in contact)
+name = "mpame63"
+[actuator]
+model = "force-balance"
+E = 0.8e6
+nu = 0.49
+r_i = 0.2e-3
+r_b = 0.5e-3
+gap = 0.012e-3
+alpha_deg = 63.0
+l0 = 40e-3
+[range]
+p_min = 10e3
+p_max = 500e3
+[outputs]
+fields = ["dl", "beta", "ddl_dp"]
+inverse = true
+[target]
+real = "float"
+tier = "auto"
+max_error = 2e-6
+""",
 }
 
 UNSEEN_TOML = """\
@@ -521,6 +576,22 @@ def start_session(session, factory) -> None:
             copy = modified_copy(d / "modified" / "generated")
             start_job(name, ["build", "--check", "--out", str(copy), "--scene", "mpam60"], factory,
                       after=["fresh", "check"])
+        elif name == "verify_shipped":
+            prev = ["fresh"]
+            for n in shipped():
+                start_job(f"verify_{n}", ["verify", "--scene", n, "--exhaustive"], factory, after=prev)
+                prev = [f"verify_{n}"]
+        elif name == "verify_unseen":
+            (d / "unseen10").mkdir()
+            prev = [f"verify_{n}" for n in shipped()] + ["fresh"]
+            for n, text in UNSEEN10.items():
+                (d / "unseen10" / f"{n}.toml").write_text(text, encoding="utf-8")
+                start_job(f"build_{n}", ["build", "--scene", str(d / "unseen10" / f"{n}.toml"), "--out",
+                                         str(d / "unseen10" / "gen")], factory, after=prev)
+                start_job(f"verify_{n}", ["verify", "--scene", str(d / "unseen10" / f"{n}.toml"), "--dir",
+                                          str(d / "unseen10" / "gen"), "--exhaustive"], factory,
+                          after=[f"build_{n}"])
+                prev = [f"verify_{n}"]
         elif name == "unseen":
             (d / "unseen").mkdir()
             (d / "unseen" / "mpamx45.toml").write_text(UNSEEN_TOML, encoding="utf-8")

@@ -164,7 +164,8 @@ def inverse_kernel(tag, heavy: int = 0, max_error: float | None = None):
     ends = MODEL.forward(np.array([PC, 800e3]))["dl"]
     s_ = float((ends[1] - ends[0]) / (800e3 - PC))
     dl = ca.SX.sym("dl")
-    inv1 = ca.Function(f"{sc.name}_inv1", [dl], [PC + (dl - float(ends[0])) * (1 / s_), dl * 0], ["dl"], ["p", "v"])
+    inv1 = ca.Function(f"{sc.name}_inv1", [dl], [PC + (dl - float(ends[0])) * (1 / s_), dl * 0, 0 * dl + 1 / s_],
+                       ["dl"], ["p", "v", "dpdl"])
     p = ca.SX.sym("p")
     q = p - PC
     y = p * (1 / 800e3) + 0.5
@@ -197,7 +198,6 @@ def kernels():
                                        ("p_o", None, 32, 3), ("ddl_dp", None, 48, 3), ("dbeta_dp", None, 32, 3)]))
     out.append(inverse_kernel("inverse"))
     out.append(inverse_kernel("inverse_mul", heavy=N_OPS))
-    out.append(inverse_kernel("inverse_tight", max_error=2e-9))
     return out
 
 

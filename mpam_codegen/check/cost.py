@@ -193,10 +193,10 @@ def estimate_forward(scene: Scene, model: Model, tier: Tier, table: dict | None 
 
 
 def search_evaluations(scene: Scene, model: Model) -> int:
-    """The contact branch's search: the forward's dl at both ends of the window, then the bisection
-    (``actuator_inverse.c.j2``), when the answer lies in the window (it does when the forward meets
-    max_error: :func:`mpam_codegen.emit.actuator.search_window`)."""
-    return 2 + (2 * search_window(scene, model)).bit_length() - 1
+    """The contact branch's search (``actuator_inverse.c.j2``): the forward's dl at the guess (the
+    Newton correction), at both ends of the window, then the bisection, when the answer lies in the
+    window (:func:`mpam_codegen.emit.actuator.search_window`)."""
+    return 3 + (2 * search_window(scene, model)).bit_length() - 1
 
 
 def dl1_counts(tier: Tier) -> Counter:
@@ -221,7 +221,8 @@ def inverse_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]
     if use_s1 and tier.inv1 is not None:
         e = search_evaluations(scene, model)
         step = Counter({"search": 1}) + dl1_counts(tier)
-        out["s1"] = base + op_counts(tier.inv1) + Counter({k: v * e for k, v in step.items()})
+        out["s1"] = base + op_counts(tier.inv1) + Counter({k: v * e for k, v in step.items()}) + \
+            Counter({"add": 1, "mul": 1})  # the Newton correction of the guess
     return out
 
 

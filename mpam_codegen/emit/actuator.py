@@ -208,25 +208,16 @@ def inverse_ends(scene: Scene, model: Model) -> dict[str, tuple[float, float, fl
     return out
 
 
-def search_window(scene: Scene, model: Model) -> int:
-    """Keys either side of the explicit inverse's guess that hold the answer when the forward meets its budget.
+#: Keys either side of the corrected first guess the inverse's search brackets first.
+SEARCH_WINDOW = 16
 
-    The guess is the exact model's inverse (to a few ulps); the forward's dl may be off by max_error
-    (float; 1e-12 for double) of max |dl|, which moves the answer by that over the smallest |dl/dp|
-    of the contact stage, counted in keys (ulps) at P_C, where they are finest; plus 16 for the
-    guess's own rounding; rounded up to a power of two.  A performance parameter only: an answer
-    outside the window is found all the same (by doubling steps).
-    """
-    c = model.const
-    real = scene.target.real
-    ft = np.float32 if real == "float" else np.float64
-    lo, hi = max(c.P_c, scene.range.p_min), scene.range.p_max
-    r = model.forward(np.linspace(lo, hi, 33))
-    slope = float(np.min(np.abs(r["ddl_dp"])))
-    err = (scene.target.max_error if real == "float" else 1e-12) * float(np.max(np.abs(r["dl"])))
-    ulp = float(np.spacing(ft(_round_up_real(lo, real) if real == "float" else lo)))
-    keys = (err / slope / ulp if slope > 0 else 2.0 ** 24) + 16
-    return int(2 ** min(24, max(4, math.ceil(math.log2(keys)))))
+
+def search_window(scene: Scene, model: Model) -> int:
+    """Keys either side of the search's corrected guess that hold the answer: one Newton step on the
+    emitted forward's own dl, with the exact model's dp/ddl, leaves the rounding of dl (a key or two)
+    and the forward's slope error (1e-6 of the step).  A performance parameter only: an answer
+    outside the window is found all the same (by doubling steps)."""
+    return SEARCH_WINDOW
 
 
 def _inverse_data(scene: Scene, model: Model, tier: Tier,

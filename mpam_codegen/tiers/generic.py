@@ -86,7 +86,7 @@ def generic_tier(scene: Scene, model: Model) -> Tier:
         dsb = -dcb * (cb + cb_c) / (ca.sqrt(1 - cb * cb) + sb_c)
         u = ca.asin(dsb * cb_c - dcb * sb_c) / c.delta_beta
         det, Ni, _ = model.det_ni(u)
-        inv1 = ca.Function(f"{name}_inv1", [dl], [Ni / det, u], ["dl"], ["p", "v"])
+        inv1 = ca.Function(f"{name}_inv1", [dl], [Ni / det, u, ca.jacobian(Ni / det, dl)], ["dl"], ["p", "v", "dpdl"])
     return GenericTier("generic", fields, s0, s1, inv1, {"max_iter": 50, "tolerance": tol, "tolerance_step": tol_step})
 
 

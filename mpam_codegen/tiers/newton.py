@@ -328,7 +328,8 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
         t = ca.sqrt((1 - cb) / (1 + cb))
         vv = (-2 * dcb / ((1 + cb) * (1 + cb_c)) / (t + bp.t_c)) / bp.tau
         pp = -_horner(bp.B, vv) / ((1 - vv) * _horner(bp.At, vv))
-        inv1 = ca.Function(f"{name}_inv1", [dl], [pp, vv], ["dl"], ["p", "v"])
+        # dp/ddl: the search's first correction (emit: actuator_inverse.c.j2)
+        inv1 = ca.Function(f"{name}_inv1", [dl], [pp, vv, ca.jacobian(pp, dl)], ["dl"], ["p", "v", "dpdl"])
     return NewtonTier("newton", fields, s0, s1, inv1, info)
 
 

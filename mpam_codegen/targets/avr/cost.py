@@ -20,9 +20,10 @@ the compiler, its flags, the templates or CasADi):
   contact point; multiplications and divisions by 0.1 .. 10; square roots of 0.1 .. 3; acos
   of -0.95 .. 0.95; ...); surrogate fits of K = 16 .. 64 pieces of degree 2 .. 8 with random
   coefficients falling off with the order, alone and two, four or six in one stage (sharing
-  their pieces or not); empty kernels (1 and 6 output fields, one and both stages) and three
-  inverses around a linear contact branch whose search takes its fixed number of steps (two
-  window widths; one with a dearer forward).  40 kernels in all.
+  their pieces or not); empty kernels (1 and 6 output fields, one and both stages) and two
+  inverses around a linear contact branch whose search takes its fixed number of steps (one
+  with a dearer forward).  39 kernels in all.  (The inverse's fixed cost and one step of its
+  search always come together, eight steps to a call: the fit puts it all into ``search``.)
 * Every kernel ran at 24 pressures of the contact stage (72 kPa .. 800 kPa).  The model's own
   operation counts of the kernels (``check.cost.stage_counts`` / ``inverse_counts``) and each
   kernel's cycles *at its dearest input* were solved for these figures by non-negative least
@@ -77,8 +78,8 @@ from __future__ import annotations
 #: cycles per operation class (ATmega2560, avr-gcc 5.4 -Os, avr-libc 2.0, simavr 1.6)
 CYCLES: dict[str, float] = {
     "forward": 33,
-    "inverse": 30,
-    "search": 104,
+    "inverse": 0,
+    "search": 134,
     "output": 35,
     "add": 132,
     "twice": 91,
@@ -97,7 +98,7 @@ CYCLES: dict[str, float] = {
     "acos": 2610,
     "atan": 2680,
     "atan2": 3034,
-    "exp": 2274,
+    "exp": 2273,
     "log": 2488,
     "sur_locate": 47,
     "sur_row": 565,
