@@ -54,9 +54,9 @@ REF_TOL = 1e-12
 CHUNKS_PER_WORKER = 6
 #: Seconds between progress lines.
 PROGRESS_EVERY = 10.0
-#: Seconds (on all workers) the inverse's sweep may take: a dearer inverse (a tier whose forward, which
-#: the inverse's search evaluates, is slow: generic) is swept at every n-th float instead.
-INVERSE_BUDGET = 150.0
+#: The inverse's search evaluates the tier's forward eight times a call: the surrogate's inverse is swept at
+#: every float, newton's (a Newton solve each time) at every 8th, generic's (a rootfinder) at every 256th.
+INVERSE_STRIDE = {"surrogate": 1, "newton": 8, "generic": 256}
 #: Bump when the meaning of a cached result changes.
 SWEEP_VERSION = 1
 
@@ -296,14 +296,20 @@ def _parse_inverse(parts: list[list[list[str]]]) -> dict:
     return acc
 
 
+def inverse_stride(tier: str | None) -> int:
+    """:data:`INVERSE_STRIDE` of a tier's name (``newton:2`` is a newton); 1 when unknown."""
+    return INVERSE_STRIDE.get((tier or "").partition(":")[0], 1)
+
+
 def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int = 1, workers: int | None = None,
-          log=print, use_cache: bool = True, stride0: int | None = None) -> SweepResult:
+          log=print, use_cache: bool = True, stride0: int | None = None, tier: str | None = None) -> SweepResult:
     """Sweep the float pair ``gen_dir/<name>.{h,c}`` (every float when ``stride = 1``); see the module doc.
 
     ``stride0``: the stride below P_C and of the inverse when they should differ from the contact
     stage's (a sampled sweep: every float in contact, every stride0-th elsewhere).
     """
     stride0 = stride if stride0 is None else stride0
+    stride_i = stride0 * inverse_stride(tier)
     if scene.target.real != "float":
         raise ValueError(f"{scene.name}: an exhaustive sweep is for float builds (real = {scene.target.real!r})")
     name, NAME = scene.name, scene.name.upper()
@@ -315,7 +321,7 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     dl_scale = float(np.max(np.abs(model.forward(np.array(ends, float))["dl"])))
     rt_abs = budget * dl_scale
     cache = _cache_dir() if use_cache else None
-    ck = _cache_key(scene, gen_dir, stride * 1_000_003 + stride0, rt_abs)
+    ck = _cache_key(scene, gen_dir, (stride * 1_000_003 + stride0) * 1_000_003 + stride_i, rt_abs)
     if cache is not None and (cache / f"{ck}.json").is_file():
         res = SweepResult.from_json((cache / f"{ck}.json").read_text())
         res.cached = True
@@ -370,23 +376,14 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
         rising = bool(model.has_contact and float(np.diff(model.forward(
             np.array([max(c.P_c, scene.range.p_min), scene.range.p_max]))["dl"])[0]) > 0)
         contact = "1" if rising else "-1"
-        stride_i = stride0
-        probe = max(1, (kb - ka) // 20_000)
-        if probe > stride_i:  # time 20,000 inverses spread over the range: is every n-th float affordable?
-            t1 = time.monotonic()
-            host.run_sweep(exe, ["i", str(ka), str(kb), str(probe), contact])
-            cost = (time.monotonic() - t1) / ((kb - ka) // probe + 1)
-            need = cost * (kb - ka) / stride_i / workers
-            if need > INVERSE_BUDGET:
-                stride_i = max(stride_i, math.ceil(need / INVERSE_BUDGET) * stride_i)
-                log(f"[{name}] the inverse costs {cost * 1e6:.1f} us a call: every {stride_i}th float of "
-                    f"[DL_MIN, DL_MAX] (every one would take {need:.0f} s)")
         for lo, hi in _chunks(ka, kb, nparts, stride_i):
             seeded = lo != ka
             jobs.append(("i", [("+i" if seeded else "i"), str(lo), str(hi), str(stride_i), contact],
                          (hi - lo) // stride_i + (0 if seeded else 1)))
         total = sum(j[2] for j in jobs)
-        log(f"[{name}] {what} sweep of the inverse: {total:,} floats in [DL_MIN, DL_MAX] = [{dmin:.9g}, {dmax:.9g}] m ...")
+        log(f"[{name}] {what} sweep of the inverse: {total:,} floats in [DL_MIN, DL_MAX] = [{dmin:.9g}, {dmax:.9g}] m"
+            + (f" (every {stride_i}th: the {tier} tier's inverse evaluates its forward eight times a call)"
+               if stride_i > stride0 else "") + " ...")
         inv = _parse_inverse(_run_pool(exe, jobs, workers, log, f"[{name}] inverse", total))
         inv["lo"], inv["hi"] = float(np.float32(dmin)), float(np.float32(dmax))
         inv["stride"] = stride_i

@@ -70,7 +70,8 @@ def verify_actuator(scene, gen_dir: Path, work: Path, exhaustive_sweep: bool, lo
     rep = Report(name, "actuator", scene.target.real, man.get("tier", "?"), "")
     if scene.target.real == "float":
         stride0 = 1 if exhaustive_sweep else SAMPLED_STRIDE
-        res = exhaustive.sweep(scene, model, gen_dir, work / "sweep", stride=1, stride0=stride0, log=log)
+        res = exhaustive.sweep(scene, model, gen_dir, work / "sweep", stride=1, stride0=stride0, log=log,
+                               tier=man.get("tier"))
         inv_n = res.inv["n"] if res.inv else 0
         rep.method = ((f"exhaustive: every float in [{res.p_lo:g}, {res.p_hi:g}] Pa ({res.n:,} forward"
                        if res.exhaustive else

@@ -172,7 +172,7 @@ def finish(scene: Scene, model: Model, tier: Tier, grid_errors: dict, n: int, wo
     em1 = emit_scene(scene, model, tier, dl_ends=dl_ends)
     if scene.target.real == "float":
         write(em1, work / "gen1")
-        res = exhaustive.sweep(scene, model, work / "gen1", work / "sweep", log=log)
+        res = exhaustive.sweep(scene, model, work / "gen1", work / "sweep", log=log, tier=tier.name)
         found = exhaustive.problems(res, scene, em1.header)
         errors = {f: exhaustive.stated(res.bound(f)) for f in scene.outputs.fields}
         how = exhaustive.describe(res)
