@@ -55,11 +55,13 @@ COMBOS = [("newton", "float"), ("newton", "double"), ("generic", "float"), ("gen
 
 # --------------------------------------------------------------------------- scenes
 def shipped_actuators() -> list[str]:
-    """The shipped single-actuator scenes (not the [effector] ones)."""
+    """The shipped single-actuator float and double scenes (not the [effector] ones, nor the q15
+    builds, whose C contract is another: tests/test_q15.py)."""
     try:
-        return shipped("actuator")
+        names = shipped("actuator")
     except TypeError:  # an older scene.shipped() without kinds
-        return shipped()
+        names = shipped()
+    return [n for n in names if load(n).target.real != "q15"]
 
 
 def shipped60() -> Scene:

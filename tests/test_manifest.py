@@ -29,9 +29,12 @@ def test_manifest_matches_header_and_scene(name):
     h = (GEN / f"{name}.h").read_text()
     N = name.upper()
     assert m["scene"] == sc.to_dict() and m["real"] == sc.target.real and m["mcu"] == sc.target.mcu
-    assert m["status"] == dict(contract.STATUS)
-    for code, value in contract.STATUS.items():
+    status = contract.status_of(m["real"])  # a q15 build has OK and UNREACHABLE only (docs/q15.md)
+    assert m["status"] == dict(status)
+    for code, value in status.items():
         assert re.search(rf"^#define\s+{N}_{code}\s+{value}\b", h, flags=re.M), code
+    for code in set(contract.STATUS) - set(status):
+        assert not re.search(rf"^#define\s+{N}_{code}\b", h, flags=re.M), code
     assert m["p_min"] == _macro(h, f"{N}_P_MIN") and m["p_max"] == _macro(h, f"{N}_P_MAX")
     xs = " ".join(f"X({f})" for f in m["fields"])
     assert re.search(rf"^#define\s+{N}_FIELDS\(X\)\s+{re.escape(xs)}\s*$", h, flags=re.M)

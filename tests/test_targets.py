@@ -64,8 +64,9 @@ def test_no_makefile_inside_the_package():
     """The package compiles its harnesses from Python; c_harness/ keeps the user's Makefiles."""
     found = [p.relative_to(ROOT) for p in PKG.rglob("*") if p.name == "Makefile" or p.suffix == ".mk"]
     assert not found, found
-    # and one harness C file per target, serving actuator and effector
-    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "harness.c", "harness.c"]
+    # and one harness C file per target, serving actuator and effector, and one per target for q15 builds
+    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "harness.c", "harness.c",
+                                                                      "harness_q15.c", "harness_q15.c"]
 
 
 # --------------------------------------------------------------------------- [target] mcu
@@ -80,7 +81,7 @@ def test_mcu_defaults_follow_real():
     assert Scene.from_dict(_data(real="float")).target.mcu == "atmega2560"
     assert Scene.from_dict(_data(real="double")).target.mcu == "host"
     assert load("mpam60").target.mcu == "atmega2560"  # shipped scenes keep loading unchanged
-    assert spec.DEFAULT_MCU == {"float": "atmega2560", "double": "host"}
+    assert spec.DEFAULT_MCU == {"float": "atmega2560", "double": "host", "q15": "atmega2560"}
 
 
 def test_mcu_explicit_values():

@@ -10,8 +10,10 @@ from mpam_codegen.physics import reference
 from mpam_codegen.physics.lookup import reference_at
 
 from mpam_codegen.targets import host as verify_host
+from mpam_codegen.targets.host import q15 as host_q15
 from mpam_codegen.physics.model import Model, round_up
-from mpam_codegen.spec import Scene
+from mpam_codegen.spec import Scene, contract
+from mpam_codegen.tiers import q15
 
 #: Grid size of MODEL.md section 9 (at least 10,001 pressures).
 GRID = 10_001
@@ -47,3 +49,37 @@ def measure_forward(scene: Scene, model: Model, gen_dir: Path, build_dir: Path,
     rows = verify_host.as_arrays(verify_host.run_forward(exe, p))
     ref = reference_at(model, p)
     return errors(rows, ref, scene.outputs.fields), len(p)
+
+
+def q15_reference(scene: Scene, model: Model) -> dict[str, np.ndarray]:
+    """The mpmath reference at every code's pressure (65,536 of them; cached on disk by the reference)."""
+    return reference_at(model, q15.code_pressures(scene))
+
+
+def q15_errors(raw: dict, ref: dict, scales: dict, fields) -> tuple[dict[str, float], dict[str, float]]:
+    """(normalized error, error in LSB) per field of raw int16 outputs against the reference."""
+    norm, lsb = {}, {}
+    for k in fields:
+        y = np.asarray(raw[k], np.float64) * scales[k]
+        norm[k] = reference.normalized_error(y, ref[k])
+        lsb[k] = float(np.max(np.abs(np.asarray(raw[k], np.float64) - ref[k] / scales[k])))
+    return norm, lsb
+
+
+def measure_q15(scene: Scene, model: Model, gen_dir: Path, build_dir: Path
+                ) -> tuple[dict[str, float], dict[str, float], int]:
+    """Compile a q15 build with the host harness, run every code, and return its errors against the
+    reference: (normalized per field, LSB per field, 65,536).  A stage that differs from the
+    reference's at any code is an error (the C's CODE_C must be the reference's contact code)."""
+    exe = host_q15.build_harness_q15(scene.name, gen_dir, build_dir)
+    m = contract.read_manifest(gen_dir, scene.name)
+    rows = host_q15.run_all_codes(exe, m["fields"])
+    ref = q15_reference(scene, model)
+    bad = np.nonzero(rows["stage"] != ref["stage"])[0]
+    if len(bad):
+        raise ValueError(f"{scene.source}: the q15 build's stage differs from the reference's at {len(bad)} codes "
+                         f"(first {int(bad[0])})")
+    if np.any(rows["status"] != contract.OK):
+        raise ValueError(f"{scene.source}: the q15 forward returned a status other than OK")
+    norm, lsb = q15_errors(rows, ref, m["q15"]["scales"], m["fields"])
+    return norm, lsb, q15.CODES

@@ -36,6 +36,7 @@ among auto's candidates either); :func:`host_cost` prices it out of reach.
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -46,6 +47,7 @@ from mpam_codegen.spec import Scene
 from mpam_codegen.targets.avr import cost as avr_cost
 from mpam_codegen.targets.host import cost as host_cost_table
 from mpam_codegen.tiers import Tier
+from mpam_codegen.tiers.q15 import Q15Tier
 
 #: CasADi operation -> operation class of the cost tables (None: costs nothing, it is not code)
 OP_CLASS: dict[int, str | None] = {
@@ -167,8 +169,50 @@ def _stages_used(scene: Scene, model: Model, tier: Tier) -> tuple[bool, bool]:
     return scene.range.p_min < c.P_c, tier.has_s1 and scene.range.p_max >= c.P_c
 
 
+def q15_segment_counts(seg, forward: bool = True) -> Counter:
+    """Operations of one q15 segment's path (``actuator_q15.c.j2``): locating the piece (its cost
+    depends on the piece width 2^s: the index and fraction are bytes of the code for s = 8), one
+    interpolation per tabulated field (``q15_lerp`` for s <= 8, which shares the 8-bit product;
+    ``q15_lerp9`` / ``q15_lerp10`` for wider pieces), one store per constant field."""
+    names = [k for k, _ in seg.tables] if forward else ["dl"]
+    n_tab = sum(1 for k in names if not seg.is_const(k))
+    c: Counter = Counter()
+    if n_tab:
+        c[f"q15_locate{seg.shift}"] += 1
+        c["q15_lerp" if seg.shift <= 8 else f"q15_lerp{seg.shift}"] += n_tab
+    c["q15_const"] += len(names) - n_tab
+    return c
+
+
+def q15_stage_counts(tier: Q15Tier) -> dict[str, Counter]:
+    """Per stage, the operations of ``<name>_forward`` on a q15 build (no float operation at all)."""
+    base: Counter = Counter({"q15_forward": 1})
+    if len(tier.segments) == 2:
+        base["q15_stage"] += 1
+    return {f"s{seg.stage}": base + q15_segment_counts(seg) for seg in tier.segments}
+
+
+def q15_inverse_counts(tier: Q15Tier) -> dict[str, Counter]:
+    """Per stage, ``<name>_inverse``'s bisection over that stage's n codes: at most ceil(log2 n) halvings
+    (``q15_bisect``), each with one dl evaluation, and 2 more (the nearer of the last two codes); an
+    evaluation is a call of the dl helper (``q15_dl_call``) with its stage test, locate and interpolation."""
+    out = {}
+    for seg in tier.segments:
+        halvings = max(0, math.ceil(math.log2(seg.hi - seg.lo + 1)))
+        one = Counter({"q15_dl_call": 1}) + q15_segment_counts(seg, forward=False)
+        if len(tier.segments) == 2:
+            one["q15_stage"] += 1
+        c = Counter({"q15_inverse": 1, "q15_bisect": halvings})
+        for k, v in one.items():
+            c[k] += (halvings + 2) * v
+        out[f"s{seg.stage}"] = c
+    return out
+
+
 def stage_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
     """Operation counts of each stage path of ``<name>_forward`` (wrapper included)."""
+    if isinstance(tier, Q15Tier):
+        return q15_stage_counts(tier)
     use_s0, use_s1 = _stages_used(scene, model, tier)
     wrapper: Counter = Counter({"forward": 1})
     if use_s0 and use_s1:
@@ -195,6 +239,8 @@ def inverse_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]
     """Operation counts of each piece's path of ``<name>_inverse`` (``emit.actuator._inverse_c``)."""
     if not scene.outputs.inverse:
         return {}
+    if isinstance(tier, Q15Tier):
+        return q15_inverse_counts(tier)
     use_s0, use_s1 = _stages_used(scene, model, tier)
     base = Counter({"inverse": 1})
     if use_s0 and use_s1:
@@ -223,6 +269,9 @@ def host_cost(tier: Tier) -> float:
     :mod:`mpam_codegen.targets.host.cost`.
     """
     w = host_cost_table.WEIGHTS
+    if isinstance(tier, Q15Tier):  # integer interpolation: the dearest segment's tables
+        return float(w["q15_call"] + max(sum(1 for k, _ in s.tables if not s.is_const(k)) for s in tier.segments)
+                     * w["q15_lerp"])
     if tier.s1_fits:
         return float(sum((2 * f.n - 1 if f.deriv else f.n) * w["horner_step"] + w["piece"]
                          for f in tier.s1_fits)) + w["surrogate_call"]

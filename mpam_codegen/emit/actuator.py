@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mpam_codegen.emit import casadi_c as emit
+from mpam_codegen.emit import q15 as emit_q15
 from mpam_codegen.emit.render import render
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import Scene, SceneError, contract
@@ -112,7 +113,8 @@ class Emitted:
     header: str
     source: str
     errors: dict[str, float] | None = None
-    code: ActuatorCode | None = None  # the data header and source were rendered from
+    code: "ActuatorCode | emit_q15.Q15Code | None" = None  # the data header and source were rendered from
+    errors_lsb: dict[str, float] | None = None  # q15 builds: the errors in LSB of each field
 
     def manifest(self) -> dict:
         return manifest(self)
@@ -198,13 +200,17 @@ def _fmt_err(e: float) -> str:
 
 def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = None,
                errors: dict[str, float] | None = None, grid_size: int | None = None,
-               choice: str | None = None) -> Emitted:
+               choice: str | None = None, errors_lsb: dict[str, float] | None = None) -> Emitted:
     """Render the header and source of one scene (pure: writes nothing)."""
     if scene.actuator.model != "force-balance":
         raise SceneError(f"{scene.source}: [actuator] model = {scene.actuator.model!r} is Python only: "
                          "C is generated for model = \"force-balance\"")
     model = model or Model(scene)
     tier = tier or make_tier(scene, model)
+    if scene.target.real == "q15":  # 16-bit fixed point: its own templates (docs/q15.md)
+        code = emit_q15.q15_code(scene, model, tier, __version__, errors, errors_lsb, grid_size, choice)
+        header, source = emit_q15.render_q15(code)
+        return Emitted(scene, model, tier, header, source, errors, code, errors_lsb)
     name, real = scene.name, scene.target.real
     c, a = model.const, model.act
     lo, hi = scene.range.p_min, scene.range.p_max
@@ -264,6 +270,8 @@ def _value(lit: str | None) -> float | None:
 def manifest(em: Emitted) -> dict:
     """The build's facts as plain data (``<name>.json``; :func:`mpam_codegen.spec.contract.read_manifest`)."""
     a, sc = em.code, em.scene
+    if isinstance(a, emit_q15.Q15Code):
+        return emit_q15.q15_manifest(a, sc, em.tier)
     return {
         "manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": a.name,
         "generator": f"mpam_codegen {a.version}", "scene": sc.to_dict(),

@@ -21,16 +21,20 @@ import sympy
 
 from mpam_codegen import targets
 from mpam_codegen.check import cost as cost_model
-from mpam_codegen.check.accuracy import measure_forward
+from mpam_codegen.check.accuracy import measure_forward, measure_q15
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write
 from mpam_codegen.physics.model import Model
 from mpam_codegen.pipeline.files import write_pair
 from mpam_codegen.spec import Scene, SceneError
 from mpam_codegen.targets import runner
 from mpam_codegen.tiers import Tier, make_tier
+from mpam_codegen.tiers.q15 import SHIFTS as Q15_SHIFTS
 
 
 def _candidates(scene: Scene, model: Model) -> list[str]:
+    if scene.target.real == "q15":
+        # auto never changes a scene's real type (the API); a q15 scene picks among q15 builds
+        return ["q15"] + [f"q15:{s}" for s in Q15_SHIFTS]
     names = ["surrogate", "newton"]
     if model.has_contact:
         base = make_tier(scene, model, "newton")
@@ -50,6 +54,8 @@ class Candidate:
     cost: float | None = None  # static estimate (AVR cycles for float scenes, host weights for double)
     txt: str = ""  # the estimate, as the header states it
     short: str = ""
+    errors_lsb: dict | None = None  # q15: the errors in LSB of each field
+    flash: int = 0  # q15: bytes of tables (the tie-break between equally fast candidates)
 
     @property
     def eligible(self) -> bool:
@@ -82,8 +88,13 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
         em = emit_scene(scene, model, tier)
         d = work / name.replace(":", "_")
         write(em, d / "gen")
-        errors, n = measure_forward(scene, model, d / "gen", d / "build")
-        c = Candidate(name, tier, errors, n, max(errors.values()))
+        lsb = None
+        if scene.target.real == "q15":
+            errors, lsb, n = measure_q15(scene, model, d / "gen", d / "build")
+        else:
+            errors, n = measure_forward(scene, model, d / "gen", d / "build")
+        c = Candidate(name, tier, errors, n, max(errors.values()), errors_lsb=lsb,
+                      flash=getattr(tier, "table_bytes", 0))
         out.append(c)
         if c.err > budget:
             log(f"[{scene.name}] auto: {tier.name}: max error {c.err:.2g} > max_error {budget:g}")
@@ -106,6 +117,12 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
 
 
 def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict, int, str]:
+    """:func:`choose_auto_candidate`'s (tier, errors, grid size, choice text)."""
+    best, choice = choose_auto_candidate(scene, model, work, log)
+    return best.tier, best.errors, best.n, choice
+
+
+def choose_auto_candidate(scene: Scene, model: Model, work: Path, log) -> tuple[Candidate, str]:
     """The cheapest tier/variant whose measured error meets max_error, by the static cost model.
 
     Float scenes are ranked by the model's worst case of ``<name>_forward`` on the ATmega2560
@@ -118,13 +135,14 @@ def choose_auto(scene: Scene, model: Model, work: Path, log) -> tuple[Tier, dict
     if not rows:
         raise SceneError(f"{scene.source}: [target] max_error = {budget:g}: no tier meets it "
                          f"(tried {', '.join(_candidates(scene, model))})")
-    rows.sort(key=lambda c: (c.cost, c.name))
+    rows.sort(key=lambda c: (c.cost, c.flash, c.name))  # equal cost (q15 widths): the smaller tables
     best = rows[0]
-    how = " (static cost model; measured figures: docs/avr.md)" if targets.of(scene).cost_unit == "cycles" else ""
+    where = "docs/q15.md" if scene.target.real == "q15" else "docs/avr.md"
+    how = f" (static cost model; measured figures: {where})" if targets.of(scene).cost_unit == "cycles" else ""
     others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows[1:])
     choice = (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} <= max_error "
               f"{budget:g}" + (f"; also met the budget: {others}" if others else ""))
-    return best.tier, best.errors, best.n, choice
+    return best, choice
 
 
 def _tool_versions() -> str:
@@ -212,16 +230,20 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
         if scene.target.tier == "auto" and scene.actuator.model == "force-balance":
             log(f"[{scene.name}] tier = auto: measuring every candidate against max_error = "
                 f"{scene.target.max_error:g} ...")
-            tier, errors, n, choice = choose_auto(scene, model, tmpd, log)
+            best, choice = choose_auto_candidate(scene, model, tmpd, log)
             log(f"[{scene.name}] {choice}")
-            em = emit_scene(scene, model, tier, errors, n, choice=choice)
+            em = emit_scene(scene, model, best.tier, best.errors, best.n, choice=choice, errors_lsb=best.errors_lsb)
         else:
             tier = make_tier(scene, model)
             em = emit_scene(scene, model, tier)
             if measure:
                 write(em, tmpd / "gen")
                 log(f"[{scene.name}] {tier.name}: compiling with gcc and comparing with the mpmath reference ...")
-                errors, n = measure_forward(scene, model, tmpd / "gen", tmpd / "build")
+                lsb = None
+                if scene.target.real == "q15":
+                    errors, lsb, n = measure_q15(scene, model, tmpd / "gen", tmpd / "build")
+                else:
+                    errors, n = measure_forward(scene, model, tmpd / "gen", tmpd / "build")
                 worst = max(errors, key=errors.get)
                 if errors[worst] > scene.target.max_error:
                     raise SceneError(
@@ -229,7 +251,7 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
                         f"{scene.target.tier!r}: its C measured {errors[worst]:.2g} on {worst} (normalized, "
                         f"{n} pressures against the mpmath reference); choose tier = \"auto\" or \"newton\", "
                         "or raise max_error")
-                em = emit_scene(scene, model, tier, errors, n)
+                em = emit_scene(scene, model, tier, errors, n, errors_lsb=lsb)
     write_pair(em, out_dir)
     if key is not None:
         _cache_store(cache, key, em)

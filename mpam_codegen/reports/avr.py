@@ -315,6 +315,8 @@ def measurable(sc) -> str | None:
     if not isinstance(sc, Scene):
         return ("an end-effector scene (three actuators, another C contract); this report "
                 "measures single-actuator scenes")
+    if sc.target.real == "q15":
+        return "a q15 build (16-bit fixed point, another C contract): docs/q15.md has its measured figures"
     if sc.target.mcu != verify_avr.TARGET.name:
         return (f"[target] mcu = {sc.target.mcu!r} (real = {sc.target.real!r}): this report measures "
                 f"scenes for the {verify_avr.TARGET.name}; use mcu = \"{verify_avr.TARGET.name}\" "

@@ -27,6 +27,15 @@ STATUS: Mapping[str, int] = MappingProxyType({
 #: code -> name.
 STATUS_NAMES: Mapping[int, str] = MappingProxyType({v: k for k, v in STATUS.items()})
 
+#: The codes a ``real = "q15"`` build returns (docs/q15.md): every uint16 code lies inside the range
+#: and no int16 is NaN, so BELOW_RANGE, ABOVE_RANGE and NOT_FINITE do not exist there.
+Q15_STATUS: Mapping[str, int] = MappingProxyType({"OK": OK, "UNREACHABLE": UNREACHABLE})
+
+
+def status_of(real: str) -> Mapping[str, int]:
+    """The status codes a build of real type ``real`` defines."""
+    return Q15_STATUS if real == "q15" else STATUS
+
 #: Version of the build manifest ``<name>.json`` written beside ``<name>.h`` / ``<name>.c``.
 MANIFEST_VERSION = 1
 
@@ -65,5 +74,6 @@ def read_manifest(gen_dir, name: str) -> dict:
     return data
 
 
-__all__ = ["OK", "BELOW_RANGE", "ABOVE_RANGE", "NOT_FINITE", "UNREACHABLE", "STATUS", "STATUS_NAMES",
+__all__ = ["OK", "BELOW_RANGE", "ABOVE_RANGE", "NOT_FINITE", "UNREACHABLE", "STATUS", "STATUS_NAMES", "Q15_STATUS",
+           "status_of",
            "MANIFEST_VERSION", "ManifestError", "manifest_file", "manifest_text", "read_manifest"]

@@ -151,6 +151,9 @@ class _EffValidator(_Validator):
         rng = self.range(data["range"])
         out = self.eff_outputs(data.get("outputs", {}))
         tgt = self.target(data.get("target", {}))
+        if tgt.real == "q15":
+            raise self.fail("[target] real = 'q15'", "is for single actuators: an end-effector is built in float "
+                            "or double (its kinematics need more than 16 bits)")
         return EffectorScene(name=name, actuators=acts, offset=offset, phases_deg=phases, range=rng,
                              outputs=out, target=tgt, source=self.source, shared=has_one)
 

@@ -13,16 +13,25 @@ from typing import Any, Mapping
 
 FIELDS = ("dl", "beta", "dr", "p_o", "ddl_dp", "dbeta_dp")
 MODELS = ("force-balance", "seed-printed")
-REALS = ("float", "double")
+REALS = ("float", "double", "q15")
 #: The MCUs a scene may name in ``[target] mcu`` and the reals each runs (one target folder
 #: ``mpam_codegen/targets/<folder>/`` per MCU; docs/targets.md). avr-gcc's ``double`` is 32 bits,
 #: so a double scene cannot run on the ATmega2560.
-MCUS = {"atmega2560": ("float",), "host": ("float", "double")}
-#: ``[target] mcu`` when the scene does not say: the ATmega2560 for float, the host for double.
-DEFAULT_MCU = {"float": "atmega2560", "double": "host"}
+MCUS = {"atmega2560": ("float", "q15"), "host": ("float", "double", "q15")}
+#: ``[target] mcu`` when the scene does not say: the ATmega2560 for float and q15, the host for double.
+DEFAULT_MCU = {"float": "atmega2560", "double": "host", "q15": "atmega2560"}
 _MCU_WHY = {"atmega2560": "avr-gcc's double is 32 bits; use real = \"float\" on the ATmega2560, "
                           "or mcu = \"host\" for a double scene"}
-TIERS = ("auto", "generic", "newton", "surrogate")  # and "newton:N", N = 0..20 fixed Newton steps
+TIERS = ("auto", "generic", "newton", "surrogate", "q15")  # and "newton:N", N = 0..20 fixed Newton steps,
+#                                                          "q15:S", S = 3..10 (pieces of 2^S codes)
+#: The tiers each real type may name (docs/q15.md: a q15 build has its own API, so its tiers are its own).
+REAL_TIERS = {"float": ("auto", "generic", "newton", "surrogate"), "double": ("auto", "generic", "newton", "surrogate"),
+              "q15": ("auto", "q15")}
+#: ``[target] max_error`` when the scene does not say, per real type.
+DEFAULT_MAX_ERROR = {"float": 2e-6, "double": 1e-12, "q15": 5e-5}
+#: Smallest max_error a q15 scene may ask for: rounding an output to 16 bits alone costs half an
+#: LSB, 0.5 / 32760 = 1.5e-5 of its full scale (docs/q15.md).
+Q15_MIN_ERROR = 2e-5
 
 #: Highest p_max a scene may ask for.  The model is verified up to 1e8 Pa and
 #: beyond 1e9 Pa beta sits within ~5e-5 rad of the locking angle.
@@ -337,12 +346,21 @@ class _Validator:
         if real not in REALS:
             raise self.fail(f"[{s}] real = {_fmt(real)}", f"must be one of {', '.join(REALS)}")
         tier = d.get("tier", "auto")
-        if not isinstance(tier, str) or not (tier in TIERS or re.fullmatch(r"newton:(1?[0-9]|20)", tier)):
-            raise self.fail(f"[{s}] tier = {_fmt(tier)}", f"must be one of {', '.join(TIERS)}, or newton:N "
-                                                        "(N = 0..20 fixed Newton steps)")
-        max_error = self.number(s, d, "max_error", 2e-6 if real == "float" else 1e-12)
+        if not isinstance(tier, str) or not (tier in TIERS or re.fullmatch(r"newton:(1?[0-9]|20)", tier)
+                                             or re.fullmatch(r"q15:([3-9]|10)", tier)):
+            raise self.fail(f"[{s}] tier = {_fmt(tier)}", f"must be one of {', '.join(TIERS)}, newton:N "
+                                                        "(N = 0..20 fixed Newton steps) or q15:S (S = 3..10)")
+        if tier.partition(":")[0] not in REAL_TIERS[real]:
+            raise self.fail(f"[{s}] tier = {_fmt(tier)}", f"is not a tier of real = {_fmt(real)} (its tiers: "
+                            f"{', '.join(REAL_TIERS[real])}{', newton:N' if real != 'q15' else ', q15:S'}): "
+                            + ("a q15 build is 16-bit fixed point with its own API (docs/q15.md)" if real == "q15"
+                               else "q15 is a tier of real = \"q15\" (16-bit fixed point, its own API)"))
+        max_error = self.number(s, d, "max_error", DEFAULT_MAX_ERROR[real])
         if not 0 < max_error < 1:
             raise self.fail(f"[{s}] max_error = {_fmt(max_error)}", "must lie in (0, 1)")
+        if real == "q15" and max_error < Q15_MIN_ERROR:
+            raise self.fail(f"[{s}] max_error = {_fmt(max_error)}", f"must be at least {Q15_MIN_ERROR:g} for "
+                            "real = \"q15\": rounding an output to 16 bits alone costs 1.5e-5 of its full scale")
         mcu = d.get("mcu", DEFAULT_MCU[real])
         if not isinstance(mcu, str) or mcu not in MCUS:
             raise self.fail(f"[{s}] mcu = {_fmt(mcu)}", f"must be one of {', '.join(MCUS)}")
@@ -353,4 +371,5 @@ class _Validator:
 
 
 __all__ = ["Actuator", "Range", "Outputs", "Target", "Scene", "SceneError", "FIELDS", "MCUS", "DEFAULT_MCU",
+           "REAL_TIERS", "DEFAULT_MAX_ERROR", "Q15_MIN_ERROR",
            "target_changes", "replace"]

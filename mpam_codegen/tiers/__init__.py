@@ -39,15 +39,20 @@ from .base import Tier, evaluate  # noqa: F401
 from .generic import generic_tier
 from .newton import newton_tier
 from mpam_codegen.tiers.surrogate import surrogate_tier
+from .q15 import q15_tier
 
+#: The tiers of float and double scenes (``q15`` is the tier of real = "q15" scenes: docs/q15.md).
 TIER_NAMES = ("generic", "newton", "surrogate")
+Q15_TIER_NAMES = ("q15",)
 
 def parse_tier(name: str) -> tuple[str, int | None]:
     """``"newton:2"`` -> ("newton", 2); ``"generic"`` -> ("generic", None)."""
     base, _, arg = name.partition(":")
+    if base == "q15" and (not arg or (arg.isdigit() and 3 <= int(arg) <= 10)):
+        return base, (int(arg) if arg else None)
     if base not in TIER_NAMES or (arg and (base != "newton" or not arg.isdigit() or int(arg) > 20)):
-        raise ValueError(f"unknown tier {name!r} (known: {', '.join(TIER_NAMES)}, newton:N for N = 0..20 "
-                         "fixed Newton steps)")
+        raise ValueError(f"unknown tier {name!r} (known: {', '.join(TIER_NAMES + Q15_TIER_NAMES)}, newton:N for "
+                         "N = 0..20 fixed Newton steps, q15:S for pieces of 2^S codes, S = 3..10)")
     return base, (int(arg) if arg else None)
 
 
@@ -55,8 +60,12 @@ def make_tier(scene: Scene, model: Model, tier: str | None = None) -> Tier:
     """The tier named (or the scene's ``[target] tier``; ``auto`` is resolved by :mod:`build`)."""
     name = tier or scene.target.tier
     if name == "auto":
-        name = "newton"
+        name = "q15" if scene.target.real == "q15" else "newton"
     base, arg = parse_tier(name)
+    if (base == "q15") != (scene.target.real == "q15"):
+        raise ValueError(f"tier {name!r} is not a tier of real = {scene.target.real!r}")
+    if base == "q15":
+        return q15_tier(scene, model, shift=arg)
     if base == "newton":
         t = newton_tier(scene, model, iters=arg)
         if arg is not None:

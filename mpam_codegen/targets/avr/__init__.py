@@ -80,11 +80,11 @@ TARGET = Target(
     ldflags=(f"-mmcu={SIMAVR_MCU}",),
     ldlibs=("-lm",),
     folder=Path(__file__).resolve().parent,
-    harness=("harness.c", "harness_common.h"),
+    harness=("harness.c", "harness_common.h", "harness_q15.c"),
     runner="simavr",
     run_args=("-m", SIMAVR_MCU, "-f", str(F_CPU)),
     f_cpu=F_CPU,
-    reals=("float",),
+    reals=("float", "q15"),
     tools=REQUIRED_TOOLS,
     packages=APT_PACKAGES,
     cost=avr_cost.CYCLES,
@@ -295,6 +295,9 @@ def build_firmware(scene_name: str, gen_dir, out_dir, forward_inputs: Iterable,
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     hdr = _check_scene(scene_name, gen_dir)
+    if hdr.real == "q15":
+        raise AvrError(f"scene {scene_name} is a q15 build: its harness is targets/avr/harness_q15.c "
+                       "(mpam_codegen.targets.avr.q15.run_codes)")
     if not 1 <= int(chunk_size) <= MAX_CHUNK_SIZE:
         raise ValueError(f"chunk_size must be in 1..{MAX_CHUNK_SIZE}")
     fbits = _float32_bits(forward_inputs).reshape(-1, arity)

@@ -67,6 +67,31 @@ sur_step   surrogate: one Horner step of the value, ``v = v * u + c[i]`` with ``
            read from program memory
 sur_dstep  surrogate: one Horner step of the derivative, ``d = d * u + v``
 ========== ===================================================================
+
+The ``q15_*`` classes price a ``real = "q15"`` build (docs/q15.md: integer code, no float
+routine at all).  They were fitted the same way by ``tools/avr_q15_cost_calibrate.py``: 34 real
+q15 builds (mpam60 and an alpha = 30 deg variant; 1, 2 and 6 fields; piece widths 2^3 .. 2^10;
+three with the inverse), every one of the 65,536 codes (and every raw dl of the inverse) run in
+simavr, the worst case of each of the 68 stage and inverse paths; every path is reproduced
+within 7.4 %.  Collinear classes were folded by the solve into their partners (``q15_stage``
+into ``q15_forward``, ``q15_dl_call`` and ``q15_inverse`` into ``q15_bisect`` and the
+interpolations):
+
+============== ===============================================================
+q15_forward    ``<name>_forward``'s fixed cost: call, frame, the stage store, return
+q15_stage      the stage test ``code < CODE_C`` (two segments)
+q15_locate<s>  the piece of a segment with pieces of 2^s codes: ``u = code - lo``,
+               ``i = u >> s``, the fraction scaled to 8 bits (s <= 8: for s = 8 the
+               index and fraction are the bytes of u)
+q15_lerp       one interpolated field, pieces of at most 256 codes: two table words
+               from program memory, their difference, an int16 x uint8 -> int32
+               product (libgcc ``__mulhisi3``), the rounding, the store
+q15_lerp9/10   the same for pieces of 512 / 1024 codes (the extra int32 shift)
+q15_const      a field constant over the segment: one store
+q15_inverse    ``<name>_inverse``'s fixed cost
+q15_bisect     one halving of its bisection (the loop, the comparison)
+q15_dl_call    one call of the dl helper of the inverse (plus its locate and lerp)
+============== ===============================================================
 """
 from __future__ import annotations
 
@@ -98,6 +123,24 @@ CYCLES: dict[str, float] = {
     "sur_row": 0,
     "sur_step": 305,
     "sur_dstep": 256,
+    # q15 builds (integer code only; tools/avr_q15_cost_calibrate.py, see below)
+    "q15_forward": 18,
+    "q15_stage": 0,
+    "q15_locate3": 31,
+    "q15_locate4": 23,
+    "q15_locate5": 26,
+    "q15_locate6": 30,
+    "q15_locate7": 16,
+    "q15_locate8": 2,
+    "q15_locate9": 17,
+    "q15_locate10": 0,
+    "q15_lerp": 98,
+    "q15_lerp9": 155,
+    "q15_lerp10": 166,
+    "q15_const": 8,
+    "q15_inverse": 0,
+    "q15_bisect": 35,
+    "q15_dl_call": 0,
 }
 
 #: what the figures count

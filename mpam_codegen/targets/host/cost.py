@@ -18,6 +18,8 @@ Keys of ``WEIGHTS``:
 ``piece``          surrogate: locating the piece (per fitted field)
 ``surrogate_call`` surrogate: the call of its contact-stage function
 ``not_estimable``  a tier whose cost is not statically known (an MX rootfinder loop)
+``q15_lerp``       q15: one table interpolation (two loads, an int16 x int16 -> int32 product)
+``q15_call``       q15: the call, the stage test and locating the piece
 """
 from __future__ import annotations
 
@@ -29,4 +31,6 @@ WEIGHTS = {
     "piece": 6,
     "surrogate_call": 4,
     "not_estimable": 1e6,
+    "q15_lerp": 3,
+    "q15_call": 4,
 }
