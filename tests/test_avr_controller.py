@@ -9,8 +9,11 @@
   (control in the tick ISR + the generated model's forward map in the main loop) must
   take at most 12,000 of the 16,000 cycles of a 1 ms tick.
 
-The model is the committed ``generated/mpam60.*`` unless MPAM_CONTROLLER_GEN names
-another folder (e.g. one written by ``python -m mpam_codegen build --out``).
+Every test runs twice: with the float build ``mpam60`` and with the q15 build ``mpam60_q15``
+(config.h ``MODEL_Q15``, docs/q15.md), the same actuator in 16-bit fixed point.
+
+The models are the committed ``generated/mpam60.*`` and ``generated/mpam60_q15.*`` unless
+MPAM_CONTROLLER_GEN names another folder (e.g. one written by ``python -m mpam_codegen build --out``).
 A missing AVR toolchain is a FAILURE, not a skip.
 """
 
@@ -28,12 +31,15 @@ from typing import Dict, List
 import numpy as np
 import pytest
 
+from mpam_codegen.spec import contract
 from mpam_codegen.targets import avr as va
 
 ROOT = Path(__file__).resolve().parents[1]
 CTRL_DIR = ROOT / "c_harness" / "avr" / "controller"
 GEN = Path(os.environ.get("MPAM_CONTROLLER_GEN", str(ROOT / "generated"))).resolve()
 SCENE = "mpam60"
+#: variant -> (scene, make CONFIG): the float build and the q15 build of the same actuator
+VARIANTS = {"float": ("mpam60", ""), "q15": ("mpam60_q15", "-DMODEL_Q15=1")}
 
 F_CPU = 16_000_000
 TICK_CYCLES = F_CPU // 1000      # 1 kHz loop
@@ -70,24 +76,37 @@ def _require_toolchain() -> None:
 _cache: Dict[str, object] = {}
 
 
-@pytest.fixture(scope="module")
-def workdir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("controller")
+@dataclass(frozen=True)
+class Work:
+    """Where one variant's firmware is built, and which variant (VARIANTS) it is."""
+    path: Path
+    variant: str
+
+    @property
+    def scene(self) -> str:
+        return VARIANTS[self.variant][0]
 
 
-def _build(workdir: Path) -> Path:
+@pytest.fixture(scope="module", params=list(VARIANTS))
+def workdir(request, tmp_path_factory) -> Work:
+    return Work(tmp_path_factory.mktemp(f"controller_{request.param}"), request.param)
+
+
+def _build(work: Work) -> Path:
     _require_toolchain()
-    if "build" not in _cache:
+    key = f"build:{work.variant}"
+    if key not in _cache:
+        scene_name, config = VARIANTS[work.variant]
         for ext in (".c", ".h"):
-            assert (GEN / f"{SCENE}{ext}").is_file(), f"{GEN / (SCENE + ext)} not found"
+            assert (GEN / f"{scene_name}{ext}").is_file(), f"{GEN / (scene_name + ext)} not found"
         cmd = ["make", "--no-print-directory", "-C", str(CTRL_DIR), "hex", "sim",
-               f"OUT={workdir}", f"GEN={GEN}", f"SCENE={SCENE}"]
+               f"OUT={work.path}", f"GEN={GEN}", f"SCENE={scene_name}", f"CONFIG={config}"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             pytest.fail(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n"
                         f"{proc.stdout}{proc.stderr}", pytrace=False)
-        _cache["build"] = workdir
-    return _cache["build"]  # type: ignore[return-value]
+        _cache[key] = work.path
+    return _cache[key]  # type: ignore[return-value]
 
 
 @dataclass
@@ -116,10 +135,11 @@ def _uart_lines(output: str) -> List[str]:
     return [r.strip() for r in raw if r.strip()]
 
 
-def _run_sim(workdir: Path) -> SimRun:
+def _run_sim(workdir: Work) -> SimRun:
     out = _build(workdir)
-    if "sim" in _cache:
-        return _cache["sim"]  # type: ignore[return-value]
+    key = f"sim:{workdir.variant}"
+    if key in _cache:
+        return _cache[key]  # type: ignore[return-value]
     elf = out / "controller_sim.elf"
     cmd = [shutil.which("simavr") or "simavr", "-m", "atmega2560", "-f", str(F_CPU), str(elf)]
     t0 = time.monotonic()
@@ -152,17 +172,22 @@ def _run_sim(workdir: Path) -> SimRun:
     assert rows, f"no telemetry in the simavr output:\n{text[-3000:]}"
     arr = np.array(rows, dtype=float)
     run.t = {name: arr[:, i] for i, name in enumerate(T_COLS)}
-    _cache["sim"] = run
+    _cache[key] = run
     return run
 
 
-def _dl_of(p: np.ndarray) -> np.ndarray:
-    """The model's displacement (m) at pressures p (Pa): the Python model of the scene."""
+def _model():
+    """The Python model of the actuator (mpam60; the q15 build mpam60_q15 is the same actuator)."""
     if "model" not in _cache:
         from mpam_codegen.physics import model
         from mpam_codegen import spec as scene
         _cache["model"] = model.Model(scene.load(SCENE))
-    return np.asarray(_cache["model"].forward(np.asarray(p, dtype=float))["dl"])  # type: ignore[union-attr]
+    return _cache["model"]
+
+
+def _dl_of(p: np.ndarray) -> np.ndarray:
+    """The model's displacement (m) at pressures p (Pa): the Python model of the scene."""
+    return np.asarray(_model().forward(np.asarray(p, dtype=float))["dl"])  # type: ignore[union-attr]
 
 
 # -------------------------------------------------------------------------- tests
@@ -283,7 +308,19 @@ def test_model_estimate_in_firmware(workdir):
           f"over all rows; max {err[fresh].max() if fresh.any() else float('nan'):.2f} um over "
           f"{int(fresh.sum())} rows without skipped ticks")
     assert fresh.any(), "the model never kept up with the tick (see test_loop_budget)"
-    assert err[fresh].max() <= 1.0, "firmware's estimate differs from the model (um rounding: 0.5)"
+    tol = 1.0  # um: the telemetry's rounding to um (0.5) and float rounding
+    if workdir.variant == "q15":
+        # the q15 build's own stated error (its manifest, in LSB of dl), and the pressure's rounding
+        # to the nearest code (half a code) plus half a code for p_meas printed in whole Pa, at the
+        # steepest slope of dl over the range
+        m = contract.read_manifest(GEN, workdir.scene)
+        q = m["q15"]
+        slope = float(np.max(np.abs(_model().forward(np.linspace(m["p_min"], m["p_max"], 20001))["ddl_dp"])))
+        pa_per_code = (m["p_max"] - m["p_min"]) / 65535
+        tol = 0.5 + 1e6 * (q["errors_lsb"]["dl"] * q["scales"]["dl"] + pa_per_code * slope) + 1e-3
+        print(f"q15: tolerance {tol:.3f} um (0.5 um telemetry rounding, {q['errors_lsb']['dl']} LSB stated error, "
+              f"one code {pa_per_code:.2f} Pa x {slope:.3g} m/Pa)")
+    assert err[fresh].max() <= tol, "firmware's estimate differs from the model"
 
 
 def test_loop_budget(workdir):
@@ -293,7 +330,7 @@ def test_loop_budget(workdir):
     t = run.t
     active = t["flags"].astype(int) & F_OFF == 0
     loop = (t["cyc_ctrl"] + t["cyc_model"])[active]
-    print(f"\nloop body (control in the tick ISR + {SCENE}_forward), cycles of {TICK_CYCLES} per "
+    print(f"\nloop body (control in the tick ISR + {workdir.scene}_forward), cycles of {TICK_CYCLES} per "
           f"tick: min {d['loop_min']}, median {np.median(loop):.0f} (telemetry samples), "
           f"max {d['loop_max']}")
     print(f"  control part max {d['ctrl_max']}, model part min {d['model_min']} / median "

@@ -12,6 +12,17 @@
 #ifndef CONTROLLER_CONFIG_H
 #define CONTROLLER_CONFIG_H
 
+/* ------------------------------------------------------------------- model */
+
+/* The generated model the firmware runs (make SCENE=<name>): 0 = a float build (real = "float",
+ * the default scene mpam60), 1 = a q15 build (real = "q15", docs/q15.md: integer code, no float),
+ * e.g. make sim SCENE=mpam60_q15 CONFIG=-DMODEL_Q15=1. The firmware converts the measured pressure
+ * to the nearest code (and a setpoint dl to the nearest raw dl) in float; a mismatch between this
+ * switch and the scene's header is a compile-time error. */
+#ifndef MODEL_Q15
+#define MODEL_Q15 0
+#endif
+
 /* ------------------------------------------------------------------ timing */
 
 /* Control loop rate, Hz. Timer1 in CTC mode at clk/1: OCR1A = F_CPU / CTRL_LOOP_HZ - 1,

@@ -69,7 +69,74 @@
 #if !S_HAS_INVERSE
 #error "the controller needs a scene with inverse = true"
 #endif
+
+/* The model build (config.h MODEL_Q15): a float build, <scene>_forward(float Pa), or a q15 build
+ * (docs/q15.md), <scene>_forward(uint16_t code) with int16_t fields. The rest of the firmware sees
+ * Pa and m either way, through MODEL_FORWARD, MODEL_INVERSE and MODEL_DL. */
+#define S_IS_Q15      C_CAT(SCENE_UC, _Q15)   /* 1 in a q15 header; an undefined name (0) otherwise */
+#if MODEL_Q15 != 0 && MODEL_Q15 != 1
+#error "MODEL_Q15 must be 0 (a float build) or 1 (a q15 build)"
+#endif
+#if MODEL_Q15
+#if !S_IS_Q15
+#error "MODEL_Q15 = 1 needs a q15 build (real = \"q15\"), e.g. make SCENE=mpam60_q15 CONFIG=-DMODEL_Q15=1"
+#endif
+#define S_DL_SCALE    C_CAT(SCENE_UC, _DL_SCALE)
+#define S_PA_PER_CODE C_CAT(SCENE_UC, _PA_PER_CODE)
+
+/* p (Pa) -> the nearest code, clamped to [0, 65535], with the float contract's status for p outside
+ * [P_MIN, P_MAX] (1 below, 2 above, 3 NaN), then the q15 forward map. */
+static int q15_forward_pa(float p, S_STATE *out)
+{
+    const float c = (p - S_P_MIN) * (1.0f / S_PA_PER_CODE);
+    uint16_t code;
+    int st = 0;
+    if (c != c) {
+        code = 0u;
+        st = 3;
+    } else if (c < 0.0f) {
+        code = 0u;
+        st = p < S_P_MIN ? 1 : 0;
+    } else if (c >= 65535.0f) {
+        code = 65535u;
+        st = p > S_P_MAX ? 2 : 0;
+    } else {
+        code = (uint16_t)(c + 0.5f);
+    }
+    (void)S_FORWARD(code, out);
+    return st;
+}
+
+/* dl (m) -> the nearest raw dl (clamped to int16), the q15 inverse, its code -> Pa. */
+static int q15_inverse_pa(float dl, float *p)
+{
+    const float r = dl * (1.0f / S_DL_SCALE);
+    int16_t raw;
+    uint16_t code = 0u;
+    int st;
+    if (!(r > -32768.0f)) {              /* also NaN: the inverse answers UNREACHABLE */
+        raw = -32768;
+    } else if (r >= 32767.0f) {
+        raw = 32767;
+    } else {
+        raw = (int16_t)(r < 0.0f ? r - 0.5f : r + 0.5f);
+    }
+    st = S_INVERSE(raw, &code);
+    *p = S_P_MIN + (float)code * S_PA_PER_CODE;
+    return st;
+}
+#define MODEL_FORWARD(p, out) q15_forward_pa((p), (out))
+#define MODEL_INVERSE(dl, p)  q15_inverse_pa((dl), (p))
+#define MODEL_DL(s)           ((float)(s).dl * S_DL_SCALE)
+#else
+#if S_IS_Q15
+#error "this is a q15 build: set MODEL_Q15 = 1 (make ... CONFIG=-DMODEL_Q15=1)"
+#endif
 typedef char scene_real_must_be_float[(sizeof(S_REAL) == sizeof(float)) ? 1 : -1];
+#define MODEL_FORWARD(p, out) S_FORWARD((p), (out))
+#define MODEL_INVERSE(dl, p)  S_INVERSE((dl), (p))
+#define MODEL_DL(s)           ((s).dl)
+#endif
 
 /* --------------------------------------------------------- derived constants */
 
@@ -864,7 +931,7 @@ static void model_task(void)
     }
     model_tick = tick;
     work_start(&w);
-    model_status = (int8_t)S_FORWARD(p, &model);
+    model_status = (int8_t)MODEL_FORWARD(p, &model);
     cm = work_cycles(&w);
     cyc_model = cm;
     if (cm < cyc_model_min) {
@@ -1028,7 +1095,7 @@ static void command(char *s)
     }
     c = s[0];
     if (c == 's' || c == 'p') {
-        S_REAL p;
+        float p;
         int st;
         if (!parse_i32(s + 1, &v)) {
             reject(E_NUMBER);
@@ -1042,7 +1109,7 @@ static void command(char *s)
             work_t w;
             uint16_t ci;
             work_start(&w);
-            st = S_INVERSE((S_REAL)v * 1.0e-6f, &p);   /* um -> m -> Pa, once */
+            st = MODEL_INVERSE((float)v * 1.0e-6f, &p);   /* um -> m -> Pa, once */
             ci = work_cycles(&w);
             if (ci > cyc_inverse_max) {
                 cyc_inverse_max = ci;
@@ -1050,7 +1117,7 @@ static void command(char *s)
             dl_set_um = v;
         } else {
             S_STATE s1;
-            p = (S_REAL)v;
+            p = (float)v;
             st = 0;
             if (p < S_P_MIN) {
                 p = S_P_MIN;
@@ -1059,8 +1126,8 @@ static void command(char *s)
                 p = S_P_MAX;
                 st = 2;
             }
-            S_FORWARD(p, &s1);
-            dl_set_um = round_i32(s1.dl * 1.0e6f);
+            (void)MODEL_FORWARD(p, &s1);
+            dl_set_um = round_i32(MODEL_DL(s1) * 1.0e6f);
         }
         set_pressure(p, (uint8_t)(st != 0));
         ln_start(&l, 'a');
@@ -1267,7 +1334,7 @@ static void telemetry_task(void)
     ln_i32(&l, dl_set_um);
     ln_i32(&l, round_i32(ps));
     ln_i32(&l, round_i32(pm));
-    ln_i32(&l, round_i32(model.dl * 1.0e6f));
+    ln_i32(&l, round_i32(MODEL_DL(model) * 1.0e6f));
     ln_u32(&l, duty_1e4(hi_in));
     ln_u32(&l, duty_1e4(hi_out));
     ln_u32(&l, cc);
