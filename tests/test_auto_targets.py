@@ -65,8 +65,8 @@ def _chosen(header: str) -> str:
     return m.group(1)
 
 
-@pytest.mark.parametrize("name", scene.shipped("actuator"))
-def test_shipped_auto_choice_meets_target_on_avr(name, tmp_path):
+@pytest.mark.parametrize("name", [n for n in scene.shipped("actuator") if scene.load(n).target.real == "float"])
+def test_shipped_auto_choice_meets_target_on_avr(name, tmp_path):  # q15 builds: tests/test_q15.py
     sc = scene.load(name)
     if sc.target.mcu != "atmega2560" or sc.target.tier != "auto":
         pytest.skip(f"{name} is not an ATmega2560 scene with tier = auto")

@@ -54,7 +54,8 @@ from mpam_codegen.version import __version__
 
 ROOT = Path(__file__).resolve().parents[1]
 F32 = np.float32
-SHIPPED_FLOAT = [n for n in shipped("actuator") if load(n).target.mcu == "atmega2560"]
+SHIPPED_FLOAT = [n for n in shipped("actuator") if load(n).target.mcu == "atmega2560"
+                 and load(n).target.real == "float"]  # a q15 build is not exported (docs/q15.md)
 #: the transducer scaling the demo documents (its defaults; c_harness/avr/controller/config.h)
 XDCR = {"P_FS": 1034214.0, "OUT_MIN": 0.10, "OUT_SPAN": 0.80, "COUNTS": 1024.0, "CODE_OFFSET": 0.5}
 #: semver 2.0.0 (semver.org's regular expression)
@@ -458,6 +459,7 @@ def test_refusals_are_one_line(tmp_path, libs):
     (other / "keep.txt").write_text("mine")
     cases = [
         (("--scene", "eff3", "--arduino", tmp_path / "e"), "end-effector"),
+        (("--scene", "mpam60_q15", "--arduino", tmp_path / "q"), "is a q15 build"),
         (("--arduino", tmp_path / "x"), "exactly one --scene"),
         (("--scene", "mpam60", "--scene", "mpam70", "--arduino", tmp_path / "x"), "exactly one --scene"),
         (("--scene", "mpam60", "--arduino", other), "not a library exported by mpam_codegen"),

@@ -35,6 +35,9 @@ def exportable(scene) -> str | None:
     if isinstance(scene, EffectorScene):
         return (f"scene {scene.name} is an end-effector (three actuators, another C contract): --arduino "
                 "exports single-actuator scenes; export each of its actuators as a scene of its own")
+    if scene.target.real == "q15":
+        return (f"scene {scene.name} is a q15 build (16-bit fixed point, another C contract: docs/q15.md): "
+                "--arduino exports float scenes; use the generated pair directly")
     if scene.target.mcu != "atmega2560":
         return (f"scene {scene.name} has [target] mcu = {scene.target.mcu!r} (real = {scene.target.real!r}): "
                 "--arduino exports scenes for the atmega2560 (real = \"float\": avr-gcc's double is 32 bits)")
