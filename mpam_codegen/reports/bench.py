@@ -7,7 +7,11 @@ of the same actuator:
 * ``float``: the scene's fields in float (what runs on the ATmega2560);
 * ``double``: the scene's fields in double (host);
 * ``float dl+ddl_dp``: fields ``dl`` and ``ddl_dp`` only, in float (the
-  displacement and its derivative: what a position controller needs).
+  displacement and its derivative: what a position controller needs);
+* ``q15`` and ``q15 dl+ddl_dp``: the same two field sets in 16-bit fixed point
+  (docs/q15.md), their piece widths as the tiers; the error at every one of the
+  65,536 codes, the AVR cycles at every code too (no host timing: bench.c is a
+  float bench).
 
 and measured in one run:
 
@@ -59,10 +63,11 @@ from mpam_codegen.check import accuracy
 from mpam_codegen.physics import reference
 from mpam_codegen import spec as scene_mod
 from mpam_codegen.physics.model import Model
-from mpam_codegen.spec import FIELDS, Scene
+from mpam_codegen.spec import FIELDS, Scene, contract
 from mpam_codegen import tiers
 from mpam_codegen.physics.lookup import reference_at
 from mpam_codegen.targets import avr as verify_avr
+from mpam_codegen.targets.avr import q15 as avr_q15
 from mpam_codegen.tiers import evaluate
 from mpam_codegen.pipeline import build
 from mpam_codegen.tiers import make_tier
@@ -91,6 +96,11 @@ DOUBLE_BUDGET = 1e-12
 FLOAT_BUDGET = 2e-6
 #: Fields of the "float dl+ddl_dp" build.
 DL_FIELDS = ("dl", "ddl_dp")
+#: Error budget of the q15 builds (the q15 default, docs/q15.md).
+Q15_BUDGET = 5e-5
+#: The tiers of a q15 build the benchmark reports: the piece widths, widest first.
+Q15_TIERS = ("q15:10", "q15:9", "q15", "q15:7", "q15:6", "q15:5")
+Q15_DL_TIERS = ("q15:10", "q15:9", "q15", "q15:6", "q15:4")
 
 
 @dataclass(frozen=True)
@@ -107,7 +117,7 @@ class Params:
     py_repeats: int = 9
     scipy_error_points: int = 1001  # subsample of the error grid for the scipy baselines
     quick: bool = False
-    builds: tuple[str, ...] = ("float", "double", "float-dl")  # which builds of each scene
+    builds: tuple[str, ...] = ("float", "double", "float-dl", "q15", "q15-dl")  # which builds of each scene
 
 
 FULL = Params()
@@ -118,6 +128,8 @@ QUICK = Params(grid=101, avr_grid=12, bench_points=101, repeats=3, target_ms=2, 
 TARGETS = {
     "avr_dl": {"cycles": 3000, "error": 2e-6},
     "avr_newton6": {"cycles": 15000},
+    "avr_q15_dl": {"cycles": 400, "error": 5e-5},
+    "avr_q15_6": {"cycles": 1200, "error": 5e-5},
     "host_double": {"ns": 50.0, "error": 1e-12},
     "generic_ref": {"min": 53_000, "median": 163_000, "max": 217_000, "host_ns": 1300.0},
 }
@@ -149,6 +161,8 @@ def tier_names(scene: Scene) -> list[str]:
     the order ``tier_variants`` gives them.
     """
 
+    if scene.target.real == "q15":
+        return list(Q15_DL_TIERS if tuple(scene.outputs.fields) == DL_FIELDS else Q15_TIERS)
     names = ["generic", "newton"]
     tv = getattr(tiers, "tier_variants", None)
     if tv is not None:
@@ -164,14 +178,14 @@ def tier_names(scene: Scene) -> list[str]:
 
 @dataclass
 class Build:
-    key: str          # "float", "double", "float-dl"
+    key: str          # "float", "double", "float-dl", "q15", "q15-dl"
     label: str        # for tables and plots
     scene: Scene
     avr: bool         # the build's [target] mcu is the ATmega2560: it runs there too
 
 
-def builds_of(scene: Scene, keys: Sequence[str] = ("float", "double", "float-dl")) -> list[Build]:
-    """The float, double and float dl+ddl_dp builds of one scene (those named by ``keys``)."""
+def builds_of(scene: Scene, keys: Sequence[str] = ("float", "double", "float-dl", "q15", "q15-dl")) -> list[Build]:
+    """The float, double, float dl+ddl_dp, q15 and q15 dl+ddl_dp builds of one scene (those named by ``keys``)."""
     budget_f = scene.target.max_error if scene.target.real == "float" else FLOAT_BUDGET
     budget_d = scene.target.max_error if scene.target.real == "double" else DOUBLE_BUDGET
     fl = scene.changed("target", real="float", max_error=budget_f)
@@ -183,6 +197,12 @@ def builds_of(scene: Scene, keys: Sequence[str] = ("float", "double", "float-dl"
     if tuple(scene.outputs.fields) != DL_FIELDS:
         dl = fl.changed("outputs", fields=list(DL_FIELDS))
         out.append(Build("float-dl", "float, dl+ddl_dp", dl, on_avr(dl)))
+    if "dl" in scene.outputs.fields:  # (the q15 inverse needs dl; a build without inverse would do too)
+        q = scene.changed("target", real="q15", max_error=Q15_BUDGET, tier="auto", mcu="atmega2560")
+        out.append(Build("q15", f"q15, {nf} fields", q, True))
+        if tuple(scene.outputs.fields) != DL_FIELDS:
+            qd = q.changed("outputs", fields=list(DL_FIELDS))
+            out.append(Build("q15-dl", "q15, dl+ddl_dp", qd, True))
     return [b for b in out if b.key in keys]
 
 
@@ -555,6 +575,9 @@ def _measure_c(row: Row, b: Build, model: Model, tdir: Path, p: Params, avr_ok: 
         steps.append(f"{what} {now - tt:.1f} s")
         tt = now
     try:
+        if b.scene.target.real == "q15":
+            _measure_q15(row, b, model, tdir, avr_ok, log, step, steps)
+            return
         row.errors, row.grid_n = accuracy.measure_forward(b.scene, model, tdir / "gen", tdir / "host", p.grid)
         step("C + error")
         row.exe = build_bench(b.scene.name, tdir / "gen", tdir / "bench")
@@ -568,6 +591,36 @@ def _measure_c(row: Row, b: Build, model: Model, tdir: Path, p: Params, avr_ok: 
         log(f"{row.scene} {b.label}: {row.tier}: {msg} ({', '.join(steps)})")
     except Exception as exc:  # a variant that cannot be built is reported, not fatal
         _fail(row, exc, log, b)
+
+
+def measure_avr_q15(scene: Scene, model: Model, gen_dir: Path, out_dir: Path) -> dict:
+    """measure_avr's figures of a q15 build, at every one of the 65,536 codes (docs/q15.md)."""
+    f, _, run = avr_q15.run_codes(scene.name, gen_dir, out_dir)
+    fp = verify_avr.model_footprint(scene.name, gen_dir, out_dir)
+    cyc, stage = f["cycles"].astype(float), f["stage"]
+    scales = contract.read_manifest(gen_dir, scene.name)["q15"]["scales"]
+    errs, _ = accuracy.q15_errors(f, accuracy.q15_reference(scene, model), scales, scene.outputs.fields)
+
+    def stats(x):
+        return None if len(x) == 0 else {"min": float(np.min(x)), "median": float(np.median(x)),
+                                         "max": float(np.max(x))}
+    return {"n": len(cyc), **stats(cyc), "stage1": stats(cyc[stage == 1]), "stage0": stats(cyc[stage == 0]),
+            "flash": int(fp["flash_bytes"]), "ram": int(fp["ram_bytes"]), "errors": errs,
+            "max_error": max(errs.values()), "stack": run.stack_below_call}
+
+
+def _measure_q15(row: Row, b: Build, model: Model, tdir: Path, avr_ok: bool, log, step, steps) -> None:
+    """A q15 row: the error at every code on the host, the AVR at every code (no host bench)."""
+    row.errors, lsb, row.grid_n = accuracy.measure_q15(b.scene, model, tdir / "gen", tdir / "host")
+    row.tier_info["max LSB"] = round(max(lsb.values()), 2)
+    step("C + error")
+    msg = f"error {row.max_error:.1e} ({row.worst_field}) at every code"
+    if avr_ok:
+        row.avr = measure_avr_q15(b.scene, model, tdir / "gen", tdir / "avr")
+        step("AVR")
+        msg += (f"; AVR cycles {row.avr['min']:,.0f}/{row.avr['median']:,.0f}/{row.avr['max']:,.0f}"
+                f", flash {row.avr['flash']:,} B, RAM {row.avr['ram']} B")
+    log(f"{row.scene} {b.label}: {row.tier}: {msg} ({', '.join(steps)})")
 
 
 def _fail(row: Row, exc: Exception, log, b: Build) -> None:
@@ -593,8 +646,11 @@ def _measure_rows(sc: Scene, model: Model, work: Path, p: Params, log, files: di
         files[f"{sc.name}/{b.key}"] = pf
         # solve the references here, once: the workers then find them in reference's cache
         t0 = time.monotonic()
-        reference.forward(b.scene.actuator, accuracy.pressure_grid(b.scene, model, p.grid))
-        if b.avr and avr_ok:
+        if b.scene.target.real == "q15":
+            accuracy.q15_reference(b.scene, model)
+        else:
+            reference.forward(b.scene.actuator, accuracy.pressure_grid(b.scene, model, p.grid))
+        if b.avr and avr_ok and b.scene.target.real != "q15":
             _reference_at(model, accuracy.pressure_grid(b.scene, model, p.avr_grid))
         log(f"{sc.name} {b.label}: references ({time.monotonic() - t0:.1f} s)")
         for name in tier_names(b.scene):
@@ -606,6 +662,9 @@ def _measure_rows(sc: Scene, model: Model, work: Path, p: Params, log, files: di
                 tier = make_tier(b.scene, model, name)
                 steps = [f"tier {time.monotonic() - t0:.1f} s"]
                 row.tier_info = {k: v for k, v in tier.info.items() if isinstance(v, (int, float, str))}
+                if b.scene.target.real == "q15":
+                    row.tier_info = {"pieces": "/".join(str(1 << sg.shift) for sg in tier.segments),
+                                     "table bytes": tier.table_bytes}
                 if b.key == "double" and name == "generic":
                     generic_double = tier
                 em = build.emit_scene(b.scene, model, tier)
@@ -922,6 +981,28 @@ def targets(res: Result) -> list[str]:
             within = "within" if nr.max_error <= nr.budget else "**outside**"
             out.append(head + _verdict(nr.avr["max"], t["cycles"], "cycles")
                        + f"; error {_e(nr.max_error)}, {within} the scene's budget {nr.budget:g}.")
+        # 2b. AVR, q15 (16-bit fixed point), dl + ddl_dp and all six fields
+        for key, fields_txt, build_keys in (("avr_q15_dl", "fields dl and ddl_dp", ("q15-dl",)),
+                                            ("avr_q15_6", "all six fields", ("q15",))):
+            t = T[key]
+            cands = [r for r in rows if r.build in build_keys and r.avr
+                     and (key == "avr_q15_dl" or tuple(r.fields) == FIELDS)]
+            if key == "avr_q15_dl":
+                cands += [r for r in rows if r.build == "q15" and r.fields == DL_FIELDS and r.avr]
+            ok = [r for r in cands if r.max_error <= t["error"] and r.avr["max_error"] <= t["error"]]
+            head = (f"- **{sc.name}, ATmega2560, q15 (16-bit fixed point), {fields_txt}: ≤ {t['cycles']:,} cycles "
+                    f"worst case at normalized error ≤ {t['error']:g}** (every one of the 65,536 codes): ")
+            if not cands:
+                out.append(head + "not measured.")
+            elif not ok:
+                best = min(cands, key=lambda r: r.max_error)
+                out.append(head + f"**not met**: no q15 build reaches the error (best {best.tier}: "
+                           f"{_e(best.max_error)}).")
+            else:
+                best = min(ok, key=lambda r: r.avr["max"])
+                out.append(head + f"fastest within the error: `{best.tier}`, error {_e(best.max_error)} "
+                           f"(on the AVR's own outputs {_e(best.avr['max_error'])}), flash {_n(best.avr['flash'])} B; "
+                           + _verdict(best.avr["max"], t["cycles"], "cycles") + "." + _others(ok, best, "avr"))
         # 3. host, double, all fields
         t = T["host_double"]
         head = (f"- **{sc.name}, host, double, all fields: ≤ {t['ns']:g} ns per forward+Jacobian at normalized "
@@ -1009,9 +1090,12 @@ def render_markdown(res: Result) -> str:
     lines += [
         "",
         "Builds of each scene: **float** (the scene's fields in float, as on the ATmega2560), **double** (the "
-        "same fields in double, host only) and **float, dl+ddl_dp** (only the displacement and its "
-        "derivative). Error: the worst field's normalized error of the host C, ✗ where it exceeds the build's "
-        "budget (the scene's `max_error` for float, 1e-12 for double). Host: ns per `<name>_forward` call, "
+        "same fields in double, host only), **float, dl+ddl_dp** (only the displacement and its "
+        "derivative), and **q15** / **q15, dl+ddl_dp** (the same in 16-bit fixed point, docs/q15.md: "
+        "uint16 code in, int16 fields out; its tiers are the piece widths, `q15` = pieces of 256 codes; error "
+        "and AVR cycles at every one of the 65,536 codes; no host timing, the host bench is a float bench). "
+        "Error: the worst field's normalized error of the host C, ✗ where it exceeds the build's "
+        "budget (the scene's `max_error` for float, 1e-12 for double, 5e-5 for q15). Host: ns per `<name>_forward` call, "
         "median (min) over the undisturbed repeats of all rounds. `× generic`: this tier's figure divided by the `generic` tier's in the "
         "same build (below 1 is faster). AVR cycles over the AVR grid; flash and RAM of the model code alone.",
         "",
@@ -1043,7 +1127,7 @@ def render_markdown(res: Result) -> str:
             continue
         lines.append(f"| {r.scene} | {r.build_label} | {r.tier} | {r.grid_n:,} | "
                      + " | ".join(_e(r.errors.get(f)) for f in all_f) + " |")
-    lines += ["", "AVR (float builds):", "",
+    lines += ["", "AVR (float builds on the AVR grid, q15 builds at every code):", "",
               "| scene | build | tier | pressures | stage-1 cycles min / median / max | stage-0 median "
               "| max norm. error on the AVR grid | stack B | tier info |",
               "|---|---|---|--:|--:|--:|--:|--:|---|"]
@@ -1081,7 +1165,9 @@ def render_markdown(res: Result) -> str:
         f"mpam_codegen/targets/host) evaluates the C on `accuracy.pressure_grid` ({p.grid:,} evenly spaced pressures over "
         "[p_min, p_max] in the build's real type, plus P_c and one ulp either side); max|y − y_ref| / max|y_ref| "
         "per field against the mpmath reference (34 digits, `reference.forward`). A float build is compared as "
-        "float C.",
+        "float C. A q15 build (docs/q15.md): `accuracy.measure_q15`, every one of the 65,536 codes against "
+        "the reference at its pressure, raw x scale; the AVR runs every code too "
+        "(`targets.avr.q15.run_codes`).",
         f"- **Host time**: `mpam_codegen/targets/host/bench.c`, built by `mpam_codegen.targets.host.build_bench` with "
         f"`{m.get('gcc', 'gcc')}` at `-O2 -std=c99` (no `-march`: generic x86-64) against the same emitted C. It "
         f"calls `<name>_forward` once per pressure over {p.bench_points:,} pressures of the build's grid (sorted, "
@@ -1131,8 +1217,8 @@ def render_markdown(res: Result) -> str:
 
 # --------------------------------------------------------------------- plot
 
-_MARK = {"float": "o", "double": "s", "float-dl": "^"}
-_LS = {"float": ":", "double": "--", "float-dl": "-."}
+_MARK = {"float": "o", "double": "s", "float-dl": "^", "q15": "D", "q15-dl": "v"}
+_LS = {"float": ":", "double": "--", "float-dl": "-.", "q15": "-", "q15-dl": (0, (5, 1))}
 _BASE_MARK = ("x", "+", "1", "*", "d", "p")
 ERR_FLOOR = 1e-17
 
@@ -1172,7 +1258,7 @@ def plot_pareto(scene: Scene, rows: Sequence[Row], baselines: Sequence[Baseline]
         if r.tier not in tiers:
             tiers.append(r.tier)
     cmap = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
-            "tab:olive", "tab:cyan", "tab:gray"]
+            "tab:olive", "tab:cyan", "tab:gray", "gold", "navy", "lime", "teal", "maroon", "black"]
     col = {t: cmap[i % len(cmap)] for i, t in enumerate(tiers)}
 
     def err(r):
@@ -1186,13 +1272,13 @@ def plot_pareto(scene: Scene, rows: Sequence[Row], baselines: Sequence[Baseline]
                          fmt=_MARK.get(bk, "o"), color=col[r.tier], ms=7, capsize=2, elinewidth=1, alpha=0.9)
         fr = _pareto([(r.avr["max"], err(r)) for r in ra])
         if len(fr) > 1:
-            ax1.plot(*zip(*fr), _LS.get(bk, ":"), color="0.4", lw=1)
+            ax1.plot(*zip(*fr), ls=_LS.get(bk, ":"), color="0.4", lw=1)
         rh = [r for r in ok if r.host]
         for r in rh:
             ax2.plot([r.host["median_ns"]], [err(r)], _MARK.get(bk, "o"), color=col[r.tier], ms=7, alpha=0.9)
         fr = _pareto([(r.host["median_ns"], err(r)) for r in rh])
         if len(fr) > 1:
-            ax2.plot(*zip(*fr), _LS.get(bk, ":"), color="0.4", lw=1)
+            ax2.plot(*zip(*fr), ls=_LS.get(bk, ":"), color="0.4", lw=1)
     base_handles = []
     for i, b in enumerate(baselines):
         m = _BASE_MARK[i % len(_BASE_MARK)]
@@ -1209,9 +1295,13 @@ def plot_pareto(scene: Scene, rows: Sequence[Row], baselines: Sequence[Baseline]
     ax2.axvline(TARGETS["host_double"]["ns"], color="black", lw=0.8, ls="-.")
     ax1.axvline(TARGETS["avr_dl"]["cycles"], color="black", lw=0.8, ls="-.")
     ax1.axvline(TARGETS["avr_newton6"]["cycles"], color="black", lw=0.8, ls=(0, (1, 3)))
+    ax1.axvline(TARGETS["avr_q15_dl"]["cycles"], color="tab:gray", lw=0.8, ls="-.")
+    ax1.axvline(TARGETS["avr_q15_6"]["cycles"], color="tab:gray", lw=0.8, ls=(0, (1, 3)))
+    if any(r.build.startswith("q15") for r in rows):
+        ax1.axhline(Q15_BUDGET, color="tab:gray", lw=1.0)
     ax1.set_xlabel("ATmega2560 cycles per forward+Jacobian, worst case (bar: from the median); simavr")
     ax2.set_xlabel("host ns per forward+Jacobian (gcc -O2, median)")
-    ax1.set_title(f"{scene.name}: ATmega2560, float")
+    ax1.set_title(f"{scene.name}: ATmega2560 (float and q15 builds)")
     ax2.set_title(f"{scene.name}: host")
     tier_h = [Line2D([], [], marker="o", color=col[t], ls="none", label=t) for t in tiers]
     build_h = [Line2D([], [], marker=_MARK.get(k, "o"), color="0.3", ls=_LS.get(k, ":"), label=v)
@@ -1224,9 +1314,14 @@ def plot_pareto(scene: Scene, rows: Sequence[Row], baselines: Sequence[Baseline]
     ax1.legend(handles=build_avr_h + ref_h + [
         Line2D([], [], color="black", lw=0.8, ls="-.", label=f"dl+ddl_dp target {TARGETS['avr_dl']['cycles']:,} cycles"),
         Line2D([], [], color="black", lw=0.8, ls=(0, (1, 3)),
-               label=f"newton target {TARGETS['avr_newton6']['cycles']:,} cycles")],
+               label=f"newton target {TARGETS['avr_newton6']['cycles']:,} cycles"),
+        Line2D([], [], color="tab:gray", lw=0.8, ls="-.", label=f"q15 dl+ddl_dp target {TARGETS['avr_q15_dl']['cycles']:,}"),
+        Line2D([], [], color="tab:gray", lw=0.8, ls=(0, (1, 3)), label=f"q15 six fields target "
+               f"{TARGETS['avr_q15_6']['cycles']:,}"),
+        Line2D([], [], color="tab:gray", lw=1.0, label=f"q15 max_error = {Q15_BUDGET:g}")],
         title="build (line: Pareto front)", fontsize=7, title_fontsize=8, loc="center right")
-    ax2.legend(handles=build_h + base_handles + ref_h + [
+    host_builds = {r.build for r in rows if r.host}
+    ax2.legend(handles=[h for h, k in zip(build_h, builds) if k in host_builds] + base_handles + ref_h + [
         Line2D([], [], color="black", lw=0.8, ls="--", label=f"double target error {TARGETS['host_double']['error']:g}"),
         Line2D([], [], color="black", lw=0.8, ls="-.", label=f"double target {TARGETS['host_double']['ns']:g} ns")],
         fontsize=7, loc="upper right")
