@@ -64,9 +64,11 @@ def test_no_makefile_inside_the_package():
     """The package compiles its harnesses from Python; c_harness/ keeps the user's Makefiles."""
     found = [p.relative_to(ROOT) for p in PKG.rglob("*") if p.name == "Makefile" or p.suffix == ".mk"]
     assert not found, found
-    # and one harness C file per target, serving actuator and effector, and one per target for q15 builds
-    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "harness.c", "harness.c",
-                                                                      "harness_q15.c", "harness_q15.c"]
+    # one harness C file per target, serving actuator and effector; the host's bench, its exhaustive
+    # sweep and its contract harness (docs/verify.md); one harness per target for q15 builds (docs/q15.md)
+    assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "contract.c", "harness.c",
+                                                                      "harness.c", "harness_q15.c",
+                                                                      "harness_q15.c", "sweep.c"]
 
 
 # --------------------------------------------------------------------------- [target] mcu
@@ -278,7 +280,8 @@ def test_one_status_table():
         up = h.stem.upper()
         got = {k: int(v) for k, v in re.findall(rf"^#define\s+{up}_([A-Z_]+)\s+(\d+)\b", h.read_text(), flags=re.M)
                if k in contract.STATUS}
-        assert got == dict(contract.STATUS), h.name
+        real = contract.read_manifest(ROOT / "generated", h.stem)["real"]
+        assert got == dict(contract.status_of(real)), h.name  # a q15 build has OK and UNREACHABLE only
     # no second copy of the table in the package or the test helpers
     copies = [str(f.relative_to(ROOT)) for f in [*PKG.rglob("*.py"), ROOT / "tests" / "c_helpers.py"]
               if f.name != "contract.py" and re.search(r"""["']UNREACHABLE["']\s*:\s*4""", f.read_text())]
