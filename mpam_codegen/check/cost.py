@@ -221,7 +221,13 @@ def stage_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
     if use_s0:
         out["s0"] = wrapper + op_counts(tier.s0)
     if use_s1:
-        out["s1"] = wrapper + (fits_counts(tier.s1_fits) if tier.s1_fits else op_counts(tier.s1))
+        body = fits_counts(tier.s1_fits) if tier.s1_fits else op_counts(tier.s1)
+        if tier.s1_nodes is not None:  # the newton tier's node table: locate the node, read its row
+            body["nodes_row"] += 1
+            if tier.s1_nodes.kx:  # nodes even in s / (s + kx): an addition and a division more
+                body["add"] += 1
+                body["div"] += 1
+        out["s1"] = wrapper + body
     return out
 
 

@@ -67,6 +67,23 @@ class SurrogateTable:
 
 
 @dataclass(frozen=True)
+class NodeTableCode:
+    """The newton tier's node table (tiers/newton_table.py) as its template prints it."""
+
+    K: int  # K + 1 rows
+    width: int
+    columns: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]  # C literals
+    p_lo_txt: str
+    p_hi_txt: str
+    p_lo_lit: str
+    scale_lit: str
+    fn: str  # the CasADi function of (p, row)
+    sz_arg: int
+    kx_lit: str | None = None  # nodes even in s / (s + kx) (None: even in p)
+
+
+@dataclass(frozen=True)
 class ActuatorCode:
     """Everything the actuator templates print: plain data, equal for equal emissions, picklable."""
 
@@ -123,6 +140,7 @@ class ActuatorCode:
     inv_p_at_min: str | None  # inverse: *p_i for dl below DL_MIN / above DL_MAX
     inv_p_at_max: str | None
     inv_pieces: tuple[InversePiece, ...]
+    nodes: NodeTableCode | None = None  # the newton tier's first guess (its C entry is s1_fn)
 
 
 @dataclass
@@ -302,6 +320,14 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
     fwd_funs = ([tier.s0] if use_s0 else []) + ([tier.s1] if use_s1 and tier.s1 is not None else [])
     s1_outputs = tier.s1_outputs() if use_s1 else ()
     surrogate = _surrogate_tables(tier.s1_fits, s1_outputs, real) if use_s1 and tier.s1_fits else ()
+    nodes = None
+    if use_s1 and tier.s1_nodes is not None:
+        nt = tier.s1_nodes
+        nodes = NodeTableCode(K=nt.K, width=len(nt.rows[0]), columns=tuple(nt.columns),
+                              rows=tuple(tuple(_lit(x, real) for x in r) for r in nt.rows),
+                              p_lo_txt=f"{nt.p_lo:.9g}", p_hi_txt=f"{nt.p_hi:.9g}", p_lo_lit=_lit(nt.p_lo, real),
+                              scale_lit=_lit(nt.scale, real), fn=tier.s1.name(), sz_arg=max(tier.s1.sz_arg(), 2),
+                              kx_lit=_lit(nt.kx, real) if nt.kx else None)
     inv_nums, inv_pieces = _inverse_data(scene, model, tier, dl_ends)
     s1_dl_slot = s1_outputs.index("dl") if scene.outputs.inverse and "dl" in s1_outputs else None
     all_funs = list(fwd_funs)
@@ -335,11 +361,14 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
         sz_iw=sz("sz_iw", 1),
         sz_w=sz("sz_w", 1),
         dispatch="both" if use_s0 and use_s1 else ("s1" if use_s1 else "s0"),
-        s0_fn=tier.s0.name(), s1_fn=tier.s1.name() if tier.s1 is not None else f"{name}_s1",
-        surrogate=surrogate, inv_pieces=inv_pieces, **inv_nums,
+        s0_fn=tier.s0.name(), s1_fn=tier.s1.name() if tier.s1 is not None and nodes is None else f"{name}_s1",
+        surrogate=surrogate, inv_pieces=inv_pieces, nodes=nodes, **inv_nums,
     )
     # the CasADi cleanup keeps what the wrapper references
     wrapper = render("actuator_wrapper.c.j2", a=ActuatorCode(casadi_code="", casadi_aliases=(), **data), static=False)
+    if nodes is not None:
+        wrapper += render("actuator_nodes.c.j2", a=ActuatorCode(casadi_code="", casadi_aliases=(), **data),
+                          static=False)
     casadi_code = emit.casadi_code(all_funs, name, real, wrapper)
     code = ActuatorCode(casadi_code=casadi_code, casadi_aliases=emit.casadi_aliases(casadi_code), **data)
     header, source = render_actuator(code)

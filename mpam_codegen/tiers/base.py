@@ -20,6 +20,8 @@ class Tier:
     info: dict = field(default_factory=dict)
     #: surrogate: the contact stage as piecewise polynomials instead of a CasADi function
     s1_fits: list | None = None
+    #: newton: the first guess's node table (tiers/newton_table.py); s1 then takes (p, the node's row)
+    s1_nodes: object | None = None
 
     def functions(self) -> list[ca.Function]:
         return [f for f in (self.s0, self.s1, self.inv1) if f is not None]
@@ -129,6 +131,15 @@ def evaluate(tier: Tier, model: Model, p: np.ndarray) -> dict[str, np.ndarray]:
     for s, fun in ((0, tier.s0), (1, tier.s1)):
         idx = np.nonzero(stage == s)[0]
         if len(idx) == 0:
+            continue
+        if s == 1 and tier.s1_nodes is not None:
+            nt = tier.s1_nodes
+            rows = np.array(nt.rows)[nt.index(p[idx])].T
+            res = fun.map(len(idx))(p[idx][None, :], rows)
+            res = res if isinstance(res, (list, tuple)) else [res]
+            for k, r in zip(tier.s1_outputs(), res):
+                if k in out:
+                    out[k][idx] = np.asarray(r).ravel()
             continue
         if s == 1 and tier.s1_fits:
             for f in tier.s1_fits:

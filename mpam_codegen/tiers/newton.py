@@ -15,6 +15,7 @@ from ..physics import derivation as dv
 from ..physics.model import Model
 from ..spec import Scene
 from ..targets.avr.cost import CYCLES as AVR_CYCLES
+from . import newton_table
 from .base import Tier, _select, _stage0_fun, s1_names, stage0_top
 
 @dataclass(frozen=True)
@@ -290,11 +291,22 @@ class NewtonTier(Tier):
     def describe(self) -> str:
         if "guess" not in self.info:  # no contact stage
             return self.name
+        if self.s1_nodes is not None:
+            nt = self.s1_nodes
+            step = "Halley step" if nt.order == 2 else "third-order step"
+            where = "evenly in p" if nt.kx == 0 else "evenly in (p - p_lo) / (p - p_lo + dP/dv at contact)"
+            return (f"{self.name} (first guess: the nearest of {nt.K + 1} nodes on the branch, spaced {where}, a "
+                    f"table in program memory on the AVR; then one {step} on the degree-{self.info['degree']} "
+                    "residual in v, A, R' and O/B at v from the node's Taylor rows; dl and dr from t = "
+                    "tan(beta/2); beta = beta_j + asin(sin(beta - beta_j)) by its series, no transcendental "
+                    "call)")
         it, g = self.info["iterations"], self.info["guess"]
         return (f"{self.name} (first guess: degree-{g.degree} rational in P, then {it} safeguarded Newton "
                 f"step{'' if it == 1 else 's'} on the degree-{self.info['degree']} residual in v)")
 
     def label(self) -> str:
+        if self.s1_nodes is not None:
+            return f"{self.name} ({self.s1_nodes.K + 1} nodes, 1 step)"
         if self.name == "newton" and "iterations" in self.info:
             return f"{self.name} ({self.info['iterations']} Newton steps)"
         return self.name
@@ -308,13 +320,25 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
     bp = branch_polynomial(model)
     guess, auto_iters, err = choose_guess(model, bp, scene.target.real, scene.range.p_max)
     info = {"convergence": err, "auto_iterations": auto_iters}
+    tabled = iters is None and tiered_guess(scene)  # newton:N keeps the rational guess and N steps
     if iters is None:
         iters = auto_iters
     info.update({"degree": len(bp.A) - 1, "guess": guess, "iterations": iters})
     p = ca.SX.sym("p")
-    v = newton_solve_sx(model, bp, p, iters, guess)
-    s1 = ca.Function(f"{name}_s1", [p], _select(_newton_outputs(model, bp, v, p), s1_names(scene)), ["p"],
-                     s1_names(scene))
+    nodes = None
+    p_lo = max(model.const.P_c, scene.range.p_min)
+    if tabled and scene.range.p_max > p_lo:
+        # float: the first guess from a node table, one step (issue 14; tiers/newton_table.py)
+        nodes = newton_table.node_table(model, bp, p_lo, scene.range.p_max, scene.target.real)
+    if nodes is not None:
+        row = ca.SX.sym("row", len(newton_table.ROW))
+        out = newton_table.table_outputs(model, bp, p, [row[i] for i in range(len(newton_table.ROW))], nodes.order)
+        s1 = ca.Function(f"{name}_s1n", [p, row], _select(out, s1_names(scene)), ["p", "row"], s1_names(scene))
+        info.update({"nodes": nodes.K + 1, "node_v_error": nodes.v_err, "iterations": 1})
+    else:
+        v = newton_solve_sx(model, bp, p, iters, guess)
+        s1 = ca.Function(f"{name}_s1", [p], _select(_newton_outputs(model, bp, v, p), s1_names(scene)), ["p"],
+                         s1_names(scene))
     inv1 = None
     if scene.outputs.inverse:
         dl = ca.SX.sym("dl")
@@ -329,6 +353,14 @@ def newton_tier(scene: Scene, model: Model, iters: int | None = None) -> Tier:
         vv = (-2 * dcb / ((1 + cb) * (1 + cb_c)) / (t + bp.t_c)) / bp.tau
         pp = -_horner(bp.B, vv) / ((1 - vv) * _horner(bp.At, vv))
         inv1 = ca.Function(f"{name}_inv1", [dl], [pp, vv], ["dl"], ["p", "v"])
-    return NewtonTier("newton", fields, s0, s1, inv1, info)
+    tier = NewtonTier("newton", fields, s0, s1, inv1, info)
+    tier.s1_nodes = nodes
+    return tier
+
+
+def tiered_guess(scene: Scene) -> bool:
+    """Whether ``newton`` takes its first guess from a node table: float scenes (a double scene's
+    root needs 1e-15, which a table of nearest nodes and one step do not reach in a few KiB)."""
+    return scene.target.real == "float"
 
 

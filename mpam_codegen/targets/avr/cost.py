@@ -123,6 +123,7 @@ CYCLES: dict[str, float] = {
     "sur_row": 0,
     "sur_step": 305,
     "sur_dstep": 256,
+    "nodes_row": 2100,
     # q15 builds (integer code only; tools/avr_q15_cost_calibrate.py, see below)
     "q15_forward": 18,
     "q15_stage": 0,
