@@ -105,8 +105,10 @@ def test_header_tier_line_is_the_tiers_description(tier):
     said = " ".join(line.strip(" *") for line in block.splitlines())
     assert said == t.describe()
     assert t.describe().startswith(t.name + " (")
-    words = {"generic": "fast_newton", "newton": "safeguarded Newton", "surrogate": "pieces x degree"}
-    assert words[tier.split(":")[0]] in t.describe()
+    # float newton: a node table and one step (issue 14); newton:N: the rational guess and N steps
+    words = {"generic": "fast_newton", "newton": "nodes on the branch", "newton:1": "safeguarded Newton",
+             "surrogate": "pieces x degree"}
+    assert words[tier] in t.describe()
 
 
 # ============================================================================ the effector from data
