@@ -10,21 +10,23 @@
  *   law       force-balance
  *   range     p_min = 0 Pa, p_max = 800000 Pa
  *   contact   P_c = 60213.5559 Pa, beta_c = 0.628313386 rad, beta_lock = 0.95535346 rad
- *   tier      surrogate (contact stage: dl+ddl_dp 64 pieces x degree 3, beta+dbeta_dp 64 pieces x
- *             degree 3, dr 32 pieces x degree 2, p_o 48 pieces x degree 2; coefficients in program
- *             memory on the AVR)
- *             auto chose surrogate: estimated 6,600 AVR cycles worst case (static cost model;
- *             measured figures: docs/avr.md), max normalized error 5e-07 <= max_error 2e-06; also
- *             met the budget: newton: estimated 24,200 AVR cycles, error 5.8e-07
+ *   tier      surrogate (contact stage: dl 48 pieces x degree 2, beta 32 pieces x degree 2, dr 48
+ *             pieces x degree 2, p_o 48 pieces x degree 2, ddl_dp 96 pieces x degree 2, dbeta_dp 64
+ *             pieces x degree 2; coefficients in program memory on the AVR)
+ *             auto chose surrogate: estimated 6,500 AVR cycles worst case (static cost model;
+ *             measured figures: docs/avr.md), max normalized error 4.9e-07 on the grid <= max_error
+ *             2e-06; also met the budget: newton: estimated 13,000 AVR cycles, error 3.9e-07
  *   real      float
- *   error     normalized, against the mpmath reference (MODEL.md section 9),
- *             measured on the host build of this code over 10,004 pressures:
- *             dl        1.1e-07
- *             beta      1.7e-07
- *             dr        5.1e-07
- *             p_o       3.4e-07
- *             ddl_dp    4.3e-07
- *             dbeta_dp  3.6e-07
+ *   error     normalized, max |y - y_ref| / max |y_ref| (MODEL.md section 9), a bound over every
+ *             float in [p_min, p_max]: the largest over all 1,229,148,161 of them of the host build
+ *             of this code against a double newton build of the same actuator, itself within 1.9e-15
+ *             of the mpmath reference on 10,004 pressures (docs/verify.md), plus that, rounded up:
+ *             dl        3.8e-07
+ *             beta      2.9e-07
+ *             dr        2.7e-07
+ *             p_o       4.3e-07
+ *             ddl_dp    2.4e-07
+ *             dbeta_dp  5.1e-07
  *
  * Contract: docs/contract.md. C99, no malloc, no recursion, every loop bounded.
  */
@@ -58,7 +60,7 @@ typedef struct {
 #define MPAM60_P_MAX  800000.0f /* Pa */
 #define MPAM60_P_C    60213.55859375f /* Pa, contact pressure: stage 1 for p_i >= P_C */
 #define MPAM60_DL_MIN  -0.011839642189443111f /* m, displacements the inverse reaches */
-#define MPAM60_DL_MAX  2.242841077304547e-07f /* m */
+#define MPAM60_DL_MAX  2.242840935196e-07f /* m */
 
 /* The fields of mpam60_state, in order (X-macro). */
 #define MPAM60_FIELDS(X) X(dl) X(beta) X(dr) X(p_o) X(ddl_dp) X(dbeta_dp)

@@ -14,10 +14,11 @@
  *             int16 x int16 -> int32 interpolation; stage 0: codes 0-4932, pieces of 256 codes;
  *             stage 1: codes 4933-65535, pieces of 256 codes; tables in program memory on the AVR)
  *             auto chose q15: estimated 600 AVR cycles worst case (static cost model; measured
- *             figures: docs/q15.md), max normalized error 3.2e-05 <= max_error 5e-05; also met the
- *             budget: q15:8: estimated 600 AVR cycles, error 3.2e-05; q15:7: estimated 600 AVR
- *             cycles, error 3.1e-05; q15:5: estimated 600 AVR cycles, error 3e-05; q15:6: estimated
- *             600 AVR cycles, error 3e-05; q15:9: estimated 1,000 AVR cycles, error 4.3e-05
+ *             figures: docs/q15.md), max normalized error 3.2e-05 at every code <= max_error 5e-05;
+ *             also met the budget: q15:8: estimated 600 AVR cycles, error 3.2e-05; q15:7: estimated
+ *             600 AVR cycles, error 3.1e-05; q15:5: estimated 600 AVR cycles, error 3e-05; q15:6:
+ *             estimated 600 AVR cycles, error 3e-05; q15:9: estimated 1,000 AVR cycles, error
+ *             4.3e-05
  *   real      q15: input a uint16_t code, p = P_MIN + code (P_MAX - P_MIN) / 65535
  *             (a 10-bit ADC reading of a sensor spanning [P_MIN, P_MAX]: code = adc << 6);
  *             outputs int16_t, value = raw * <NAME>_<FIELD>_SCALE (SI units)
