@@ -65,9 +65,10 @@ def test_no_makefile_inside_the_package():
     found = [p.relative_to(ROOT) for p in PKG.rglob("*") if p.name == "Makefile" or p.suffix == ".mk"]
     assert not found, found
     # one harness C file per target, serving actuator and effector; the host's bench, its exhaustive
-    # sweep and its contract harness (docs/verify.md)
+    # sweep and its contract harness (docs/verify.md); one harness per target for q15 builds (docs/q15.md)
     assert sorted(p.name for p in (PKG / "targets").rglob("*.c")) == ["bench.c", "contract.c", "harness.c",
-                                                                      "harness.c", "sweep.c"]
+                                                                      "harness.c", "harness_q15.c",
+                                                                      "harness_q15.c", "sweep.c"]
 
 
 # --------------------------------------------------------------------------- [target] mcu
@@ -82,7 +83,7 @@ def test_mcu_defaults_follow_real():
     assert Scene.from_dict(_data(real="float")).target.mcu == "atmega2560"
     assert Scene.from_dict(_data(real="double")).target.mcu == "host"
     assert load("mpam60").target.mcu == "atmega2560"  # shipped scenes keep loading unchanged
-    assert spec.DEFAULT_MCU == {"float": "atmega2560", "double": "host"}
+    assert spec.DEFAULT_MCU == {"float": "atmega2560", "double": "host", "q15": "atmega2560"}
 
 
 def test_mcu_explicit_values():
@@ -279,7 +280,8 @@ def test_one_status_table():
         up = h.stem.upper()
         got = {k: int(v) for k, v in re.findall(rf"^#define\s+{up}_([A-Z_]+)\s+(\d+)\b", h.read_text(), flags=re.M)
                if k in contract.STATUS}
-        assert got == dict(contract.STATUS), h.name
+        real = contract.read_manifest(ROOT / "generated", h.stem)["real"]
+        assert got == dict(contract.status_of(real)), h.name  # a q15 build has OK and UNREACHABLE only
     # no second copy of the table in the package or the test helpers
     copies = [str(f.relative_to(ROOT)) for f in [*PKG.rglob("*.py"), ROOT / "tests" / "c_helpers.py"]
               if f.name != "contract.py" and re.search(r"""["']UNREACHABLE["']\s*:\s*4""", f.read_text())]

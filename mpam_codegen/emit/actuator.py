@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mpam_codegen.emit import casadi_c as emit
+from mpam_codegen.emit import q15 as emit_q15
 from mpam_codegen.emit.render import render
 from mpam_codegen.physics.model import Model, round_up
 from mpam_codegen.spec import Scene, SceneError, contract
@@ -64,6 +65,23 @@ class SurrogateTable:
     scale_lit: str
     res_value: int | None  # output slot of the value (None: not an output)
     res_deriv: int | None  # output slot of the derivative
+
+
+@dataclass(frozen=True)
+class NodeTableCode:
+    """The newton tier's node table (tiers/newton_table.py) as its template prints it."""
+
+    K: int  # K + 1 rows
+    width: int
+    columns: tuple[str, ...]
+    rows: tuple[tuple[str, ...], ...]  # C literals
+    p_lo_txt: str
+    p_hi_txt: str
+    p_lo_lit: str
+    scale_lit: str
+    fn: str  # the CasADi function of (p, row)
+    sz_arg: int
+    kx_lit: str | None = None  # nodes even in s / (s + kx) (None: even in p)
 
 
 @dataclass(frozen=True)
@@ -123,6 +141,7 @@ class ActuatorCode:
     inv_p_at_min: str | None  # inverse: *p_i for dl below DL_MIN / above DL_MAX
     inv_p_at_max: str | None
     inv_pieces: tuple[InversePiece, ...]
+    nodes: NodeTableCode | None = None  # the newton tier's first guess (its C entry is s1_fn)
 
 
 @dataclass
@@ -133,7 +152,8 @@ class Emitted:
     header: str
     source: str
     errors: dict[str, float] | None = None
-    code: ActuatorCode | None = None  # the data header and source were rendered from
+    code: "ActuatorCode | emit_q15.Q15Code | None" = None  # the data header and source were rendered from
+    errors_lsb: dict[str, float] | None = None  # q15 builds: the errors in LSB of each field
 
     def manifest(self) -> dict:
         return manifest(self)
@@ -287,19 +307,25 @@ def _fmt_err(e: float) -> str:
 
 def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = None,
                errors: dict[str, float] | None = None, grid_size: int | None = None,
-               choice: str | None = None, dl_ends: dict | None = None, error_how: str | None = None) -> Emitted:
+               choice: str | None = None, dl_ends: dict | None = None, error_how: str | None = None,
+               errors_lsb: dict[str, float] | None = None) -> Emitted:
     """Render the header and source of one scene (pure: writes nothing).
 
     ``errors``: the normalized error per field the header states (rounded up to two digits);
     ``error_how``: how they were obtained (default: measured on ``grid_size`` pressures against
     the mpmath reference).  ``dl_ends``: :func:`inverse_ends` with the emitted forward's own
     displacements (DL_MIN, DL_MAX and the inverse's pieces then are the forward's).
+    ``errors_lsb``: a q15 build's errors in LSB of each field (docs/q15.md).
     """
     if scene.actuator.model != "force-balance":
         raise SceneError(f"{scene.source}: [actuator] model = {scene.actuator.model!r} is Python only: "
                          "C is generated for model = \"force-balance\"")
     model = model or Model(scene)
     tier = tier or make_tier(scene, model)
+    if scene.target.real == "q15":  # 16-bit fixed point: its own templates (docs/q15.md)
+        code = emit_q15.q15_code(scene, model, tier, __version__, errors, errors_lsb, grid_size, choice)
+        header, source = emit_q15.render_q15(code)
+        return Emitted(scene, model, tier, header, source, errors, code, errors_lsb)
     name, real = scene.name, scene.target.real
     c, a = model.const, model.act
     lo, hi = scene.range.p_min, scene.range.p_max
@@ -308,6 +334,14 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
     fwd_funs = ([tier.s0] if use_s0 else []) + ([tier.s1] if use_s1 and tier.s1 is not None else [])
     s1_outputs = tier.s1_outputs() if use_s1 else ()
     surrogate = _surrogate_tables(tier.s1_fits, s1_outputs, real) if use_s1 and tier.s1_fits else ()
+    nodes = None
+    if use_s1 and tier.s1_nodes is not None:
+        nt = tier.s1_nodes
+        nodes = NodeTableCode(K=nt.K, width=len(nt.rows[0]), columns=tuple(nt.columns),
+                              rows=tuple(tuple(_lit(x, real) for x in r) for r in nt.rows),
+                              p_lo_txt=f"{nt.p_lo:.9g}", p_hi_txt=f"{nt.p_hi:.9g}", p_lo_lit=_lit(nt.p_lo, real),
+                              scale_lit=_lit(nt.scale, real), fn=tier.s1.name(), sz_arg=max(tier.s1.sz_arg(), 2),
+                              kx_lit=_lit(nt.kx, real) if nt.kx else None)
     inv_nums, inv_pieces = _inverse_data(scene, model, tier, dl_ends)
     s1_dl_slot = s1_outputs.index("dl") if scene.outputs.inverse and "dl" in s1_outputs else None
     all_funs = list(fwd_funs)
@@ -341,11 +375,14 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
         sz_iw=sz("sz_iw", 1),
         sz_w=sz("sz_w", 1),
         dispatch="both" if use_s0 and use_s1 else ("s1" if use_s1 else "s0"),
-        s0_fn=tier.s0.name(), s1_fn=tier.s1.name() if tier.s1 is not None else f"{name}_s1",
-        surrogate=surrogate, inv_pieces=inv_pieces, **inv_nums,
+        s0_fn=tier.s0.name(), s1_fn=tier.s1.name() if tier.s1 is not None and nodes is None else f"{name}_s1",
+        surrogate=surrogate, inv_pieces=inv_pieces, nodes=nodes, **inv_nums,
     )
     # the CasADi cleanup keeps what the wrapper references
     wrapper = render("actuator_wrapper.c.j2", a=ActuatorCode(casadi_code="", casadi_aliases=(), **data), static=False)
+    if nodes is not None:
+        wrapper += render("actuator_nodes.c.j2", a=ActuatorCode(casadi_code="", casadi_aliases=(), **data),
+                          static=False)
     casadi_code = emit.casadi_code(all_funs, name, real, wrapper)
     code = ActuatorCode(casadi_code=casadi_code, casadi_aliases=emit.casadi_aliases(casadi_code), **data)
     header, source = render_actuator(code)
@@ -372,6 +409,8 @@ def _value(lit: str | None) -> float | None:
 def manifest(em: Emitted) -> dict:
     """The build's facts as plain data (``<name>.json``; :func:`mpam_codegen.spec.contract.read_manifest`)."""
     a, sc = em.code, em.scene
+    if isinstance(a, emit_q15.Q15Code):
+        return emit_q15.q15_manifest(a, sc, em.tier)
     return {
         "manifest": contract.MANIFEST_VERSION, "kind": "actuator", "name": a.name,
         "generator": f"mpam_codegen {a.version}", "scene": sc.to_dict(),

@@ -22,16 +22,20 @@ import sympy
 from mpam_codegen import targets
 from mpam_codegen.check import cost as cost_model
 from mpam_codegen.check import exhaustive
-from mpam_codegen.check.accuracy import contact_start, forward_ends, measure_forward
+from mpam_codegen.check.accuracy import contact_start, forward_ends, measure_forward, measure_q15
 from mpam_codegen.emit.actuator import Emitted, emit_scene, write
 from mpam_codegen.physics.model import Model
 from mpam_codegen.pipeline.files import write_pair
 from mpam_codegen.spec import Scene, SceneError
 from mpam_codegen.targets import runner
 from mpam_codegen.tiers import Tier, make_tier
+from mpam_codegen.tiers.q15 import SHIFTS as Q15_SHIFTS
 
 
 def _candidates(scene: Scene, model: Model) -> list[str]:
+    if scene.target.real == "q15":
+        # auto never changes a scene's real type (the API); a q15 scene picks among q15 builds
+        return ["q15"] + [f"q15:{s}" for s in Q15_SHIFTS]
     names = ["surrogate", "newton"]
     if model.has_contact:
         base = make_tier(scene, model, "newton")
@@ -51,6 +55,8 @@ class Candidate:
     cost: float | None = None  # static estimate (AVR cycles for float scenes, host weights for double)
     txt: str = ""  # the estimate, as the header states it
     short: str = ""
+    errors_lsb: dict | None = None  # q15: the errors in LSB of each field
+    flash: int = 0  # q15: bytes of tables (the tie-break between equally fast candidates)
 
     @property
     def eligible(self) -> bool:
@@ -65,8 +71,9 @@ def _round_estimate(x: float) -> str:
 
 def start_values(scene: Scene, model: Model, work: Path) -> dict | None:
     """The surrogate's start at P_C from stage 0's emitted code (:func:`~mpam_codegen.check.accuracy.contact_start`)."""
-    if not (model.has_contact and scene.range.p_min < model.const.P_c <= scene.range.p_max):
-        return None
+    if scene.target.real == "q15" or not (model.has_contact and scene.range.p_min < model.const.P_c
+                                          <= scene.range.p_max):
+        return None  # (a q15 build has no surrogate)
     em = emit_scene(scene, model, make_tier(scene, model, "newton:0"))
     write(em, work / "s0" / "gen")
     return contact_start(scene, model, work / "s0" / "gen", work / "s0" / "build")
@@ -93,8 +100,13 @@ def auto_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candida
         em = emit_scene(scene, model, tier)
         d = work / name.replace(":", "_")
         write(em, d / "gen")
-        errors, n = measure_forward(scene, model, d / "gen", d / "build")
-        c = Candidate(name, tier, errors, n, max(errors.values()))
+        lsb = None
+        if scene.target.real == "q15":
+            errors, lsb, n = measure_q15(scene, model, d / "gen", d / "build")
+        else:
+            errors, n = measure_forward(scene, model, d / "gen", d / "build")
+        c = Candidate(name, tier, errors, n, max(errors.values()), errors_lsb=lsb,
+                      flash=getattr(tier, "table_bytes", 0))
         out.append(c)
         if c.err > budget:
             log(f"[{scene.name}] auto: {tier.name}: max error {c.err:.2g} > max_error {budget:g}")
@@ -124,17 +136,19 @@ def ranked_candidates(scene: Scene, model: Model, work: Path, log) -> list[Candi
     if not rows:
         raise SceneError(f"{scene.source}: [target] max_error = {budget:g}: no tier meets it "
                          f"(tried {', '.join(_candidates(scene, model))})")
-    rows.sort(key=lambda c: (c.cost, c.name))
+    rows.sort(key=lambda c: (c.cost, c.flash, c.name))  # equal cost (q15 widths): the smaller tables
     return rows
 
 
 def _choice(scene: Scene, best: Candidate, rows: list[Candidate], rejected: list[tuple[str, str]]) -> str:
     budget = scene.target.max_error
-    how = " (static cost model; measured figures: docs/avr.md)" if targets.of(scene).cost_unit == "cycles" else ""
+    where = "docs/q15.md" if scene.target.real == "q15" else "docs/avr.md"
+    how = f" (static cost model; measured figures: {where})" if targets.of(scene).cost_unit == "cycles" else ""
+    grid = "at every code" if scene.target.real == "q15" else "on the grid"
     others = "; ".join(f"{r.name}: {r.short}, error {r.err:.2g}" for r in rows if r is not best
                        and r.name not in dict(rejected))
     rej = "; ".join(f"{n}: {why}" for n, why in rejected)
-    return (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} on the grid <= "
+    return (f"auto chose {best.name}: {best.txt}{how}, max normalized error {best.err:.2g} {grid} <= "
             f"max_error {budget:g}" + (f"; cheaper, but failed the checks over every float: {rej}" if rej else "")
             + (f"; also met the budget: {others}" if others else ""))
 
@@ -270,46 +284,66 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
             log(f"[{scene.name}] tier = auto: measuring every candidate against max_error = "
                 f"{scene.target.max_error:g} ...")
             rows = ranked_candidates(scene, model, tmpd, log)
-            if not measure:  # the grid's choice, unverified
-                em = emit_scene(scene, model, rows[0].tier, rows[0].errors, rows[0].n,
-                                choice=_choice(scene, rows[0], rows, []))
+            if scene.target.real == "q15":  # measured at every code already: every input of a q15 build
+                best = rows[0]
+                choice = _choice(scene, best, rows, [])
+                log(f"[{scene.name}] {choice}")
+                em = emit_scene(scene, model, best.tier, best.errors, best.n, choice=choice,
+                                errors_lsb=best.errors_lsb)
                 rows = []
-            rejected: list[tuple[str, str]] = []
-            for i, c in enumerate(rows):
-                log(f"[{scene.name}] auto: {c.name}, the cheapest left: the checks over every float ...")
-                em, found = finish(scene, model, c.tier, c.errors, c.n, tmpd / f"fin{i}", log,
-                                   choice=_choice(scene, c, rows, rejected))
-                over = [f for f, e in (em.errors or {}).items() if e > scene.target.max_error]
-                if over:
-                    found.append(f"{', '.join(over)} above max_error over every float")
-                if not found:
-                    log(f"[{scene.name}] {_choice(scene, c, rows, rejected)}")
-                    break
-                for f in found:
-                    log(f"[{scene.name}] auto: {c.name}: {f}")
-                rejected.append((c.name, found[0]))
+                verify = False
             else:
-                if measure:
-                    raise SceneError(f"{scene.source}: no tier that meets [target] max_error = "
-                                     f"{scene.target.max_error:g} on the grid passes the checks over every float: "
-                                     + "; ".join(f"{n}: {why}" for n, why in rejected))
+                verify = measure
+                if not measure:  # the grid's choice, unverified
+                    em = emit_scene(scene, model, rows[0].tier, rows[0].errors, rows[0].n,
+                                    choice=_choice(scene, rows[0], rows, []))
+                    rows = []
+                rejected: list[tuple[str, str]] = []
+                for i, c in enumerate(rows):
+                    log(f"[{scene.name}] auto: {c.name}, the cheapest left: the checks over every float ...")
+                    em, found = finish(scene, model, c.tier, c.errors, c.n, tmpd / f"fin{i}", log,
+                                       choice=_choice(scene, c, rows, rejected))
+                    over = [f for f, e in (em.errors or {}).items() if e > scene.target.max_error]
+                    if over:
+                        found.append(f"{', '.join(over)} above max_error over every float")
+                    if not found:
+                        log(f"[{scene.name}] {_choice(scene, c, rows, rejected)}")
+                        break
+                    for f in found:
+                        log(f"[{scene.name}] auto: {c.name}: {f}")
+                    rejected.append((c.name, found[0]))
+                else:
+                    if verify:
+                        raise SceneError(f"{scene.source}: no tier that meets [target] max_error = "
+                                         f"{scene.target.max_error:g} on the grid passes the checks over every float: "
+                                         + "; ".join(f"{n}: {why}" for n, why in rejected))
         else:
             tier = make_tier(scene, model, start=start_values(scene, model, tmpd) if measure else None)
             em = emit_scene(scene, model, tier)
             if measure:
                 write(em, tmpd / "gen")
                 log(f"[{scene.name}] {tier.name}: compiling with gcc and comparing with the mpmath reference ...")
-                errors, n = measure_forward(scene, model, tmpd / "gen", tmpd / "build")
-                em, found = finish(scene, model, tier, errors, n, tmpd / "fin", log)
-                for f in found:
-                    log(f"[{scene.name}] warning: tier = {scene.target.tier!r}: {f}")
-                worst = max(em.errors, key=em.errors.get)
-                if em.errors[worst] > scene.target.max_error:
-                    raise SceneError(
-                        f"{scene.source}: [target] max_error = {scene.target.max_error:g} is not met by tier = "
-                        f"{scene.target.tier!r}: its C measured {em.errors[worst]:.2g} on {worst} (normalized; "
-                        f"{'every float of the range' if scene.target.real == 'float' else f'{n} pressures'} "
-                        f"against the reference); choose tier = \"auto\" or \"newton\", or raise max_error")
+                if scene.target.real == "q15":
+                    errors, lsb, n = measure_q15(scene, model, tmpd / "gen", tmpd / "build")
+                    worst = max(errors, key=errors.get)
+                    if errors[worst] > scene.target.max_error:
+                        raise SceneError(
+                            f"{scene.source}: [target] max_error = {scene.target.max_error:g} is not met by tier = "
+                            f"{scene.target.tier!r}: its C measured {errors[worst]:.2g} on {worst} (normalized, every "
+                            "code against the mpmath reference); choose tier = \"auto\" or raise max_error")
+                    em = emit_scene(scene, model, tier, errors, n, errors_lsb=lsb)
+                else:
+                    errors, n = measure_forward(scene, model, tmpd / "gen", tmpd / "build")
+                    em, found = finish(scene, model, tier, errors, n, tmpd / "fin", log)
+                    for f in found:
+                        log(f"[{scene.name}] warning: tier = {scene.target.tier!r}: {f}")
+                    worst = max(em.errors, key=em.errors.get)
+                    if em.errors[worst] > scene.target.max_error:
+                        raise SceneError(
+                            f"{scene.source}: [target] max_error = {scene.target.max_error:g} is not met by tier = "
+                            f"{scene.target.tier!r}: its C measured {em.errors[worst]:.2g} on {worst} (normalized; "
+                            f"{'every float of the range' if scene.target.real == 'float' else f'{n} pressures'} "
+                            f"against the reference); choose tier = \"auto\" or \"newton\", or raise max_error")
     write_pair(em, out_dir)
     if key is not None:
         _cache_store(cache, key, em)
