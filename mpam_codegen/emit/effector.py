@@ -31,6 +31,7 @@ from pathlib import Path
 import casadi as ca
 
 from mpam_codegen.emit import casadi_c as emit
+from mpam_codegen.emit import effector_rt
 from mpam_codegen.emit.actuator import _fmt_err, render_actuator
 from mpam_codegen.emit.actuator import write as write_actuator_style
 from mpam_codegen.emit.render import render
@@ -49,6 +50,7 @@ class EffectorEmitted:
     source: str
     errors: dict | None = None
     actuators: list | None = None  # the single-actuator Emitted objects
+    rt: object | None = None  # the fixed-point engine's data (tiers.effector_rt.RtData), or None
 
     def manifest(self) -> dict:
         return manifest(self)
@@ -74,8 +76,12 @@ def _kin_eval(name: str, fn: ca.Function, ddl: bool, J: bool) -> dict:
 
 
 def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, errors: dict | None = None,
-                  grid_size: int | None = None) -> EffectorEmitted:
-    """Render <name>.h and <name>.c from the emitted actuators' data (pure: writes nothing)."""
+                  grid_size: int | None = None, rt_data=None) -> EffectorEmitted:
+    """Render <name>.h and <name>.c from the emitted actuators' data (pure: writes nothing).
+
+    ``rt_data`` (:func:`mpam_codegen.tiers.effector_rt.build`): the fixed-point engine
+    (docs/effector.md, "In real time") instead of the CasADi kinematics and Gauss-Newton.
+    """
     name, real = eff.name, eff.target.real
     g = m.geo
     kin = m.kin_function(real)
@@ -143,12 +149,30 @@ def emit_effector(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, err
         "lit": {"zero": W(0.0), "one": W(1.0), "two": W(2.0), "half": W(0.5), "axis": W(2.0 ** -12),
                 "sixth": W(1.0 / 6.0), "damp": W(GN_DAMP[real]), "tiny": W(1e-30)},
         "arc": [(W(g.d * g.cos[j]), W(g.d * g.sin[j]), W(g.l0[j])) for j in range(3)],
+        "rt": _rt_header(eff, m, rt_data) if rt_data is not None else None,
     }
+    if rt_data is not None:
+        e["series_txt"] = rt_data.kf.describe()
+        e["dl_box"] = [(L(m.dl_lo[j]), L(m.dl_hi[j])) for j in range(3)]
+        return EffectorEmitted(eff, m, render("effector.h.j2", e=e), effector_rt.render_source(eff, m, rt_data),
+                               errors, act_ems, rt_data)
     # the CasADi cleanup keeps what the wrapper references
     wrapper = render("effector_wrapper.c.j2", e=e)
     kin_code = emit.casadi_code(funs, name, real, wrapper)
     e.update(kin_code=kin_code, kin_aliases=emit.casadi_aliases(kin_code))
     return EffectorEmitted(eff, m, render("effector.h.j2", e=e), render("effector.c.j2", e=e), errors, act_ems)
+
+
+def _rt_header(eff, m, d) -> dict:
+    out = {"arith_txt": "fixed point: int32 raws with exponents fixed at build time, float in and out; each MPAM's "
+                        "surrogate evaluated from its coefficients as int32 (docs/effector.md, \"In real time\")",
+           "evals": d.inv.evals if d.inv is not None else 0}
+    if d.inv is not None:
+        out["inv_txt"] = (f"the arc through the target in closed form ({d.af.describe()}; one sqrt, one "
+                          f"reciprocal), reached when its lengths lie in the box; each MPAM's inverse surrogate p(dl); "
+                          f"an unreachable target: projected Newton on |tip - t|^2 from the better of the clamped arc "
+                          f"and the nearest box corner, at most {d.inv.evals} tip evaluations")
+    return out
 
 
 def manifest(em: EffectorEmitted) -> dict:

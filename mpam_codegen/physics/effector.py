@@ -53,8 +53,10 @@ SERIES_TOL = {"double": 2.0 ** -58, "float": 2.0 ** -28}
 #: inverse: projected Gauss-Newton, at most this many iterations, each with at most GN_HALVINGS step halvings
 GN_MAX_ITER = 20
 GN_HALVINGS = 4
-#: Gauss-Newton damping (relative to the trace of K^T K), per real type (the Python model uses double's)
+#: Gauss-Newton damping (relative to the trace of K^T K), per real type (the double C's wrapper)
 GN_DAMP = {"double": 1e-9, "float": 1e-5}
+#: the reference nearest point: Newton evaluations per start (it converges in a handful)
+NEAREST_EVALS = 40
 
 
 # ============================================================================ geometry
@@ -284,9 +286,9 @@ class EffectorModel:
     def inverse_dl(self, tip, tol: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Displacements for wanted tips (N, 3) and a status per tip (0 OK, 4 unreachable, 3 not finite).
 
-        The algorithm of the C (docs/effector.md): closed form, clamped to the box; if the tip it gives
-        is farther than ``tol`` from the target, a projected, damped Gauss-Newton iteration on the
-        distance, at most GN_MAX_ITER steps.
+        The reference for where a tip should end up (docs/effector.md, "The inverse"): the arc in closed
+        form; reached when its lengths lie in the box (within ``tol`` of the tip); otherwise the nearest
+        reachable point, :meth:`nearest_dl`.
         """
         t = np.atleast_2d(np.asarray(tip, float))
         lo, hi = np.array(self.dl_lo), np.array(self.dl_hi)
@@ -300,48 +302,80 @@ class EffectorModel:
                 continue
             tb = np.clip(ti, -self.tip_bound, self.tip_bound)
             dl = np.clip(self.closed_form_dl(tb)[0], lo, hi)
-            r, K = (a[0] for a in self.tip_of_dl(dl))
-            e = r - tb
-            cost = float(e @ e)
-            if cost <= tol * tol and np.all(tb == ti):
+            r, _ = (a[0] for a in self.tip_of_dl(dl))
+            if float(np.linalg.norm(r - tb)) <= tol and np.all(tb == ti):
                 out[i] = dl
                 continue
             status[i] = 4
-            dl, _ = self._gauss_newton(tb, dl, r, K, lo, hi)
-            out[i] = dl
+            out[i] = self.nearest_dl(tb)
         return out, status
 
-    def _gauss_newton(self, t, dl, r, K, lo, hi):
-        e = r - t
-        cost = float(e @ e)
-        step_tol = self.step_tol
-        for it in range(GN_MAX_ITER):
-            gvec = K.T @ e
-            H = K.T @ K
-            free = ~(((dl <= lo) & (gvec > 0)) | ((dl >= hi) & (gvec < 0)))
+    @cached_property
+    def _near(self) -> ca.Function:
+        """(dl, t) -> (f, g, H) of f = |tip(dl) - t|^2 / 2 (double series)."""
+        dl = ca.SX.sym("dl", 3)
+        t = ca.SX.sym("t", 3)
+        r = ca.vertcat(*self.kin_expr([dl[0], dl[1], dl[2]]))
+        f = 0.5 * ca.dot(r - t, r - t)
+        H, g = ca.hessian(f, dl)
+        return ca.Function("near", [dl, t], [f, g, H])
+
+    def nearest_dl(self, t, evals: int = NEAREST_EVALS) -> np.ndarray:
+        """The displacements of the reachable tip nearest to t: projected Newton (exact Hessian, its
+        diagonal where it is not positive definite) over the box from each of the eight corners and the
+        clamped arc, the best result.  The C runs the same iteration from the better start only, with a
+        few evaluations (docs/effector.md); this is the reference it is tested against."""
+        t = np.asarray(t, float)
+        lo, hi = np.array(self.dl_lo), np.array(self.dl_hi)
+        starts = [np.array([hi[j] if k >> j & 1 else lo[j] for j in range(3)]) for k in range(8)]
+        arc = self.closed_form_dl(t)[0]
+        if np.all(np.isfinite(arc)):
+            starts.append(np.clip(arc, lo, hi))
+        best, fbest = None, math.inf
+        for d0 in starts:
+            d, f = self._newton(t, d0, lo, hi, evals, arc if np.all(np.isfinite(arc)) else None)
+            if f < fbest:
+                best, fbest = d, f
+        return best
+
+    def _newton(self, t, dl, lo, hi, evals, arc):
+        f, g, H = (np.asarray(x, float) for x in self._near(dl, t))
+        f = float(f.ravel()[0])
+        n = 0
+        while n < evals:
+            g, H = g.ravel(), H.reshape(3, 3)
+            free = ~(((dl <= lo) & (g > 0)) | ((dl >= hi) & (g < 0)))
             if not free.any():
                 break
-            mu = GN_DAMP["double"] * np.trace(H) + 1e-30
-            Hm = np.where(np.outer(free, free), H, 0.0) + np.diag(np.where(free, mu, 1.0))
-            gm = np.where(free, gvec, 0.0)
-            step = -np.linalg.solve(Hm, gm)
-            lam, accepted = 1.0, False
-            for _ in range(GN_HALVINGS):
-                trial = np.clip(dl + lam * step, lo, hi)
-                rt, Kt = (a[0] for a in self.tip_of_dl(trial))
-                et = rt - t
-                ct = float(et @ et)
-                if ct < cost:
-                    accepted = True
+            if free.all() and arc is not None:
+                step = arc - dl
+            else:
+                Hf = H[np.ix_(free, free)]
+                if np.linalg.eigvalsh(Hf).min() > 0:
+                    sf = -np.linalg.solve(Hf, g[free])
+                else:
+                    dg = np.abs(np.diag(Hf))
+                    sf = -g[free] / np.where(dg > 0, dg, 1.0)
+                step = np.zeros(3)
+                step[free] = sf
+            step = np.clip(step, -(hi - lo), hi - lo)
+            while n < evals:
+                trial = np.clip(dl + step, lo, hi)
+                n += 1
+                ft, gt, Ht = (np.asarray(x, float) for x in self._near(trial, t))
+                ft = float(ft.ravel()[0])
+                if ft < f:
                     break
-                lam *= 0.5
-            if not accepted:
+                step = step / 2
+            else:
                 break
-            moved = float(np.max(np.abs(trial - dl)))
-            dl, r, K, e, cost = trial, rt, Kt, et, ct
-            if moved <= step_tol:
+            if not ft < f:
                 break
-        return dl, it
+            if float(np.max(np.abs(trial - dl))) <= 1e-15:
+                dl, f = trial, ft
+                break
+            dl, f, g, H = trial, ft, gt, Ht
+        return dl, f
 
     def dl_of_pmin(self, j: int) -> float:
         return float(self.model_of(j).forward(np.array([self.eff.range.p_min]))["dl"][0])

@@ -201,3 +201,65 @@ def surrogate_tier(scene: Scene, model: Model) -> Tier:
     fits = fit_scene(scene, model)
     info = {"pieces": {f.field: (f.K, f.n) for f in fits}}
     return SurrogateTier("surrogate", scene.outputs.fields, s0, None, base.inv1 if base else None, info, fits)
+
+
+# ============================================================================ inverse surrogate
+def _inv_cost(K: int, n: int) -> float:
+    return n * (COST["mul"] + COST["add"]) + (n + 1) * COST["lpm"]
+
+
+def fit_inverse(scene: Scene, model: Model, budget: float | None = None) -> PiecewiseFit | None:
+    """p(dl) on the contact branch as K uniform pieces in dl of degree n (field "p", the interval
+    [dl(p_max), dl(max(P_c, p_min))]), the cheapest (K, n) by the cost estimate whose round trip
+    |dl(p_fit(dl)) - dl| stays within SAFETY * max_error of max |dl| on a dense grid (double model).
+
+    The branch is monotone (MODEL.md section 5), so p(dl) is smooth there; the data are the explicit
+    inverse (dl -> beta -> P_i, exact in double).  None when the range never reaches contact.
+    """
+    c = model.const
+    a_p = max(c.P_c, scene.range.p_min)
+    b_p = scene.range.p_max
+    if not (model.has_contact and b_p > a_p):
+        return None
+    d = model.forward(np.array([a_p, b_p]))["dl"]
+    lo, hi = float(min(d)), float(max(d))
+    budget = (scene.target.max_error if budget is None else budget) * SAFETY
+    scale = float(np.max(np.abs(model.forward(np.linspace(scene.range.p_min, b_p, 201))["dl"])))
+    dense = np.linspace(lo, hi, 20001)
+
+    def p_of(dls):
+        p = model.inverse(np.asarray(dls, float))
+        p = np.where(np.isfinite(p), p, a_p)
+        return {"p": np.clip(p, a_p, b_p)}
+
+    real_bytes = 4 if scene.target.real == "float" else 8
+    best = None
+    for n in N_CHOICES:
+        for K in K_CHOICES:
+            if K * (n + 1) * real_bytes > MAX_TABLE_BYTES:
+                break
+            if best is not None and _inv_cost(K, n) >= best[0]:
+                continue
+            cs = _fit_pieces(K, n, lo, hi, "p", None, p_of)
+            h = (hi - lo) / K
+            y = (dense - lo) / h
+            k = np.clip(y.astype(int), 0, K - 1)
+            u = 2 * (y - k) - 1
+            pf = np.empty_like(dense)
+            for j in range(K):
+                sel = k == j
+                pf[sel] = cheb.chebval(u[sel], cs[j])
+            back = model.forward(np.clip(pf, a_p, b_p))["dl"]
+            if float(np.max(np.abs(back - dense))) / scale <= budget:
+                best = (_inv_cost(K, n), K, n, cs)
+                break
+    if best is None:
+        raise ValueError(f"{scene.source}: [target] max_error = {scene.target.max_error:g} is out of reach for the "
+                         f"inverse surrogate p(dl): no K <= {K_CHOICES[-1]} pieces of degree n <= {N_CHOICES[-1]}")
+    _, K, n, cs = best
+    mono = []
+    for cv in cs:
+        pm = np.polynomial.Polynomial(cheb.cheb2poly(cv))(np.polynomial.Polynomial([-1.0, 2.0])).coef
+        pm = np.concatenate([pm, np.zeros(n + 1 - len(pm))])
+        mono.append(tuple(float(x) for x in pm))
+    return PiecewiseFit("p", None, K, n, lo, hi, tuple(mono))

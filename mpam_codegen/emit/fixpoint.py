@@ -1,0 +1,151 @@
+"""C statements of a fixed-point program (:mod:`mpam_codegen.tiers.fixpoint`).
+
+:func:`statements` turns a :class:`~mpam_codegen.tiers.fixpoint.Program` into the body of a C
+function: one ``int32_t`` per value, the helpers of ``templates/fixpoint.c.j2`` (prefix ``P``)
+for products and conversions, the inputs read from the C expressions given, the outputs
+written to the lvalues given.  The Python evaluation of the same program
+(:meth:`Program.evaluate`) is bit-exact with it.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+from mpam_codegen.tiers.fixpoint import Node, Program
+
+
+def _int(v: int) -> str:
+    """An int32 literal (the most negative one written as an expression)."""
+    v = int(v)
+    if v < -(2 ** 31) + 1 or v >= 2 ** 31:
+        raise OverflowError(f"raw {v} does not fit int32")
+    return f"{v}L" if v >= 0 else f"(-{-v}L)"
+
+
+def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mapping[str, str],
+               var: str = "v", indent: str = "    ") -> list[str]:
+    """The C lines computing ``prog``: ``inputs[name]`` is the C expression of an input's raw (or,
+    for a float input, ``P + "from_float(x, e)"`` is applied when the name maps to ``("float", expr)``);
+    ``outputs[name]`` the lvalue an output is stored to."""
+    U = P.upper()
+    names: dict[int, str] = {}
+    lines: list[str] = []
+
+    def ref(n: Node) -> str:
+        while n.kind == "scale":
+            n = n.args[0]
+        return names[n.id]
+
+    def shifted(r: str, s: int) -> str:
+        """r * 2^-s: whole bytes by C shifts, the rest by the unrolled helpers."""
+        if s == 0:
+            return r
+        q, b = divmod(abs(s), 8)
+        if s > 0:
+            x = f"({r} >> {8 * q})" if q else r
+            return f"{P}asr{b}({x})" if b else x
+        x = f"{U}SHL({r}, {8 * q})" if q else r
+        return f"{P}shl{b}({x})" if b else x
+
+    def operand(x: Node, s: int, e_at: int) -> str:
+        if x.kind == "const":
+            return _int(round(x.value / 2.0 ** e_at))
+        return shifted(ref(x), s)
+
+    # each output is written as soon as its value exists: fewer int32 values stay live (the
+    # AVR then spills fewer of them to the stack)
+    pending: dict[int, list] = {}
+    for o in prog.outputs:
+        base = o.node
+        while base.kind == "scale":
+            base = base.args[0]
+        pending.setdefault(base.id, []).append(o)
+
+    def emit_outputs(nid: int) -> None:
+        for o in pending.pop(nid, []):
+            lhs = outputs[o.name]
+            node = o.node
+            r = ref(node) if node.kind != "zero" else "0"
+            if o.kind == "float":
+                lines.append(f"{indent}{lhs} = {P}to_float({r}, {node.e});")
+            else:
+                lines.append(f"{indent}{lhs} = {shifted(r, o.e - node.e)};")
+
+    by_ref = set()  # nodes read by reference (consts in sums are literals instead)
+    for n in prog.live():
+        for i, x in enumerate(n.args):
+            if isinstance(x, Node) and not (n.kind == "add" and x.kind == "const"):
+                while x.kind == "scale":
+                    x = x.args[0]
+                by_ref.add(x.id)
+    for n in prog.live():
+        if n.kind == "scale":
+            continue
+        v = f"{var}{n.id}"
+        if n.kind == "in":
+            src = inputs[n.name]
+            if isinstance(src, tuple):
+                kind, expr = src
+                assert kind == "float"
+                src = f"{P}from_float({expr}, {n.e})"
+            code = src
+        elif n.kind == "zero":
+            emit_outputs(n.id)
+            continue
+        elif n.kind == "const":
+            if n.id not in by_ref and n.id not in pending:
+                continue  # only ever added: written as a literal at the sum's exponent
+            code = _int(round(n.value / 2.0 ** n.e))
+        elif n.kind == "neg":
+            code = f"-{ref(n.args[0])}"
+        elif n.kind == "add":
+            a, b = (operand(x, s, n.e) for x, s in zip(n.args, n.shift))
+            code = f"{U}ADD({a}, {b})"
+        elif n.kind in ("mul", "mul16", "mul24"):
+            if n.kind == "mul":
+                fn = f"{P}mul{n.k}{_signs(n)}"
+            elif n.kind == "mul24":
+                fn = f"{P}mul24_{n.k}{_signs(n)}"
+            else:
+                fn = f"{P}mul16" + (f"_{n.k}" if n.k else "")
+            a = ref(n.args[0])
+            b = ref(n.args[1]) if isinstance(n.args[1], Node) else _int(n.raw_const)
+            code = f"{fn}({a}, {b})"
+        elif n.kind == "sqrt":
+            a = n.args[0]
+            code = f"{P}from_float(sqrtf({P}to_float({ref(a)}, {a.e})), {n.e})"
+        elif n.kind == "recip":
+            a = n.args[0]
+            code = f"{P}from_float(1.0f / {P}to_float({ref(a)}, {a.e}), {n.e})"
+        else:
+            raise AssertionError(n.kind)
+        names[n.id] = v
+        lines.append(f"{indent}int32_t {v} = {code};")
+        emit_outputs(n.id)
+    for nid in list(pending):  # outputs of the zero node
+        emit_outputs(nid)
+    return lines
+
+
+def _signs(n: Node) -> str:
+    """"s" for an operand that may be negative (its sign is corrected), "u" for one known >= 0."""
+    a = n.args[0]
+    b = n.args[1]
+    sb = (n.raw_const < 0) if not isinstance(b, Node) else b.lo < 0
+    return ("s" if a.lo < 0 else "u") + ("s" if sb else "u")
+
+
+def variants(progs) -> tuple[list, list, list[int]]:
+    """The mul and mul24 helpers (post shift k, which operands may be negative) and the mul16 post shifts
+    the programs use (the template emits those)."""
+    ks, ks24, ks16 = set(), set(), set()
+    for prog in progs:
+        for n in prog.live():
+            if n.kind in ("mul", "mul24"):
+                sg = _signs(n)
+                (ks if n.kind == "mul" else ks24).add((n.k, sg[0] == "s", sg[1] == "s"))
+            elif n.kind == "mul16":
+                ks16.add(n.k)
+    return sorted(ks), sorted(ks24), sorted(ks16)
+
+
+__all__ = ["statements", "variants"]
