@@ -190,7 +190,20 @@ def manifest(em: EffectorEmitted) -> dict:
         "errors": {k: float(_fmt_err(v)) for k, v in e.items() if k in ("x", "y", "z", "J", "dl", "inverse")} or None,
         "actuators": [a.manifest() for a in em.actuators or ()],
         "index": list(m.index),
+        "engine": _rt_manifest(em.rt) if em.rt is not None else {"arithmetic": eff.target.real},
     }
+
+
+def _rt_manifest(d) -> dict:
+    """The fixed-point engine's choices, as the build made them (docs/effector.md, "In real time")."""
+    out = {"arithmetic": "fixed", "kinematics": {"u_hi": d.kf.u_hi, "H_degree": len(d.kf.h) - 1,
+                                                "S_degree": len(d.kf.s) - 1,
+                                                "fit_errors": {k: float(_fmt_err(v)) for k, v in d.kf.errors.items()}},
+           "actuators": [{"pieces": a.fit.K, "degree": a.fit.n, "e_p": a.e_p, "e_dl": a.e_dl} for a in d.acts]}
+    if d.inv is not None:
+        out["inverse"] = {"arc_degree": len(d.af.g) - 1, "arc_v_hi": d.af.v_hi, "newton_evals": d.inv.evals,
+                          "actuators": [{"pieces": a.inv.fit.K, "degree": a.inv.fit.n} for a in d.acts]}
+    return out
 
 
 def write(em: EffectorEmitted, out_dir: Path) -> list[Path]:

@@ -93,7 +93,7 @@ def source_data(eff: ef.EffectorScene, m: ef.EffectorModel, data: "rt.RtData") -
         span_bits = [int(np.float32(I.span[j]).view(np.uint32)) for j in range(3)]
         n2 = I.arc_a.outputs[0].node
         v_out = [o for o in I.arc_b.outputs if o.name == "v"][0]
-        e_dl = data.acts[0].e_dl
+        e_dl = I.e_dl
         lo, hi = m.dl_lo, m.dl_hi
         hidx = {"h00": 0, "h01": 1, "h02": 2, "h11": 3, "h12": 4, "h22": 5}
         e["inv"] = {
@@ -111,7 +111,7 @@ def source_data(eff: ef.EffectorScene, m: ef.EffectorModel, data: "rt.RtData") -
                                                    **{k: f"mid[{i}]" for i, k in enumerate(I.mid)}}, " " * 4),
             "nhess": _lines(I.nhess, P, {**aux_idx, **{k: f"mid[{i}]" for i, k in enumerate(I.mid)}},
                             {k: f"h[{i}]" for k, i in hidx.items()}, " " * 4),
-            "nmid": len(I.mid),
+            "nmid": len(I.mid), "hess_before": I.hessians,
             "corners": _lines(I.corners, P, t_in, {f"d{k}": f"d2[{k}]" for k in range(8)}, " " * 12),
             "e_e": [o for o in I.ntip.outputs if o.name == "fx"][0].e,
             "e_d2": I.corners.outputs[0].e, "e_g": I.ngrad.outputs[0].e,
@@ -128,6 +128,7 @@ def source_data(eff: ef.EffectorScene, m: ef.EffectorModel, data: "rt.RtData") -
         progs += [I.arc_a, I.arc_b, I.arc_c, I.ntip, I.ngrad, I.nhess, I.corners]
     ks, ks24, ks16 = efx.variants(progs)
     ks = sorted(set(ks) | {(0, False, False)} | ({(0, True, True)} if eff.outputs.inverse else set()))
+    ks16 = sorted(set(ks16) | ({0} if eff.outputs.inverse else set()))
     ks24 = sorted(ks24)
     e.update(ks=ks, ks24=ks24, ks16=ks16)
     return e

@@ -64,7 +64,10 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
         for o in pending.pop(nid, []):
             lhs = outputs[o.name]
             node = o.node
-            r = ref(node) if node.kind != "zero" else "0"
+            if node.kind == "zero":
+                lines.append(f"{indent}{lhs} = 0;")
+                continue
+            r = ref(node)
             if o.kind == "float":
                 lines.append(f"{indent}{lhs} = {P}to_float({r}, {node.e});")
             else:

@@ -13,6 +13,8 @@ from mpam_codegen.physics import effector as ef
 from mpam_codegen.pipeline.actuator import build_scene
 from mpam_codegen.pipeline.files import write_pair
 from mpam_codegen.spec import SceneError
+from mpam_codegen.tiers import effector_rt
+from mpam_codegen.tiers.surrogate import fit_inverse
 
 #: pressures per axis of the build-time error grid (every triple: 16^3 = 4,096 with the P_c points)
 GRID_N = 13
@@ -47,6 +49,19 @@ def measure(eff: ef.EffectorScene, m: ef.EffectorModel, gen_dir: Path, build_dir
     return e, len(P)
 
 
+def real_time_data(eff: ef.EffectorScene, m: ef.EffectorModel, act_ems: list, log=print):
+    """The fixed-point engine's data (docs/effector.md, "In real time") for a float scene whose actuators
+    are all surrogates, else None (the CasADi kinematics and Gauss-Newton of a double scene)."""
+    tiers = [em.tier for em in act_ems]
+    if eff.target.real != "float" or not effector_rt.applicable(tiers):
+        if eff.target.real == "float":
+            log(f"[{eff.name}] an actuator is not on the surrogate tier: the float kinematics (not real time)")
+        return None
+    log(f"[{eff.name}] fixed point: kinematics fits, inverse surrogates, programs ...")
+    inv_fits = [fit_inverse(em.scene, em.model) for em in act_ems] if eff.outputs.inverse else None
+    return effector_rt.build(eff, m, tiers, inv_fits)
+
+
 def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = True, log=print) -> EffectorEmitted:
     """The effector's build: each actuator through build.build_scene, then emit, measure, write."""
     t0 = time.monotonic()
@@ -62,12 +77,13 @@ def build_effector(eff: ef.EffectorScene, out_dir: Path, measure_errors: bool = 
         for sc in m.scenes:
             log(f"[{eff.name}] actuator {sc.name} through the single-actuator pipeline ...")
             act_ems.append(build_scene(sc, tmpd / "act", measure=measure_errors, log=log))
-        em = emit_effector(eff, m, act_ems)
+        rt = real_time_data(eff, m, act_ems, log)
+        em = emit_effector(eff, m, act_ems, rt_data=rt)
         if measure_errors:
             write(em, tmpd / "gen")
             log(f"[{eff.name}] compiling with gcc and comparing with the mpmath reference ...")
             errors, n = measure(eff, m, tmpd / "gen", tmpd / "build")
-            em = emit_effector(eff, m, act_ems, errors, n)
+            em = emit_effector(eff, m, act_ems, errors, n, rt_data=rt)
     write_pair(em, out_dir)
     log(f"[{eff.name}] wrote {out_dir / (eff.name + '.h')}, {out_dir / (eff.name + '.c')} "
         f"({time.monotonic() - t0:.1f} s)")

@@ -80,6 +80,22 @@ def _cheb_monomials(f, lo: float, hi: float, n: int) -> np.ndarray:
     return coef
 
 
+#: a fit is evaluated in x = 2 v / hi - 1 (on [-1, 1]) instead of v when its monomials in v would cancel
+#: by more than this factor (high degrees over a wide range)
+CANCEL_MAX = 16.0
+
+
+def _fit_in(f, hi: float, n: int) -> tuple[np.ndarray, bool]:
+    """Degree-n Chebyshev fit of f on [0, hi]: (monomial coefficients, normalized), the variable v or,
+    when its monomials would cancel, x = 2 v / hi - 1."""
+    c = _cheb_monomials(f, 0.0, hi, n)
+    vs = np.linspace(0.0, hi, 257)
+    peak = max(float(np.max(np.abs(_polyval(c, vs)))), 1e-300)
+    if sum(abs(a) * hi ** k for k, a in enumerate(c)) <= CANCEL_MAX * peak:
+        return c, False
+    return _cheb_monomials(lambda x: f((x + 1) * hi / 2), -1.0, 1.0, n), True
+
+
 def _polyval(c, x):
     acc = np.zeros_like(np.asarray(x, float)) + c[-1]
     for a in c[-2::-1]:
@@ -94,31 +110,52 @@ def _dcoef(c) -> np.ndarray:
 # ============================================================================ kinematics fits
 @dataclass(frozen=True)
 class KinFits:
-    """H(u), S(u) as polynomials in u on [0, u_hi] (monomials, low order first)."""
+    """H(u), S(u) as polynomials on [0, u_hi] (monomials, low order first) in u or, when ``norm``, in
+    x = 2 u / u_hi - 1."""
 
     u_hi: float
     h: tuple[float, ...]
     s: tuple[float, ...]
     errors: dict = field(default_factory=dict)  # the fits' own tip / J errors (double), normalized
+    norm: bool = False
+
+    @property
+    def dxdu(self) -> float:
+        return 2.0 / self.u_hi if self.norm else 1.0
+
+    def _d(self, c, order):
+        for _ in range(order):
+            c = _dcoef(c) * self.dxdu
+        return tuple(float(x) for x in c)
 
     @property
     def dh(self):
-        return tuple(_dcoef(self.h))
+        return self._d(self.h, 1)
 
     @property
     def ds(self):
-        return tuple(_dcoef(self.s))
+        return self._d(self.s, 1)
 
     @property
     def d2h(self):
-        return tuple(_dcoef(_dcoef(self.h)))
+        return self._d(self.h, 2)
 
     @property
     def d2s(self):
-        return tuple(_dcoef(_dcoef(self.s)))
+        return self._d(self.s, 2)
+
+    def x_of(self, u):
+        return 2.0 * u / self.u_hi - 1.0 if self.norm else u
+
+    def var(self, prog: fx.Program, u: fx.Node, low=False) -> fx.Node:
+        """The polynomials' variable as a node of prog."""
+        if not self.norm:
+            return u
+        return prog.add(prog.mulc(u, 2.0 / self.u_hi, low), prog.const(-1.0), clip=(-1.0 - 1e-6, 1.0 + 1e-6))
 
     def describe(self) -> str:
-        return (f"polynomials in u = theta^2 on [0, {self.u_hi:.4g}]: H of degree {len(self.h) - 1}, "
+        var = f"x = 2 u / {self.u_hi:.4g} - 1" if self.norm else "u = theta^2"
+        return (f"polynomials in {var} on u in [0, {self.u_hi:.4g}]: H of degree {len(self.h) - 1}, "
                 f"S of degree {len(self.s) - 1} (Chebyshev fits)")
 
 
@@ -160,30 +197,36 @@ def kinematic_fits(m: ef.EffectorModel, max_error: float) -> KinFits:
     Kmax = float(np.max(np.abs(ex_K)))
     tol = FIT_SHARE * max_error
 
-    def errs(h, s):
-        tip, K = _tip_K(m, dl, lambda u: _polyval(h, u), lambda u: _polyval(s, u),
-                        lambda u: _polyval(_dcoef(h), u), lambda u: _polyval(_dcoef(s), u))
+    def errs(h, s, norm):
+        k = KinFits(u_hi, tuple(h), tuple(s), {}, norm)
+        tip, K = _tip_K(m, dl, lambda u: _polyval(h, k.x_of(u)), lambda u: _polyval(s, k.x_of(u)),
+                        lambda u: _polyval(np.array(k.dh), k.x_of(u)), lambda u: _polyval(np.array(k.ds), k.x_of(u)))
         return (float(np.max(np.abs(tip - ex_tip))) / D, float(np.max(np.abs(K - ex_K))) / Kmax)
 
-    def fit(f):
-        return lambda n: _cheb_monomials(f, 0.0, u_hi, n)
+    # one variable for both (u or the normalized x): the one the higher-degree reference fits want
+    norm = _fit_in(H_exact, u_hi, MAX_DEGREE)[1] or _fit_in(S_exact, u_hi, MAX_DEGREE)[1]
+
+    def fit(f, n):
+        if norm:
+            return _cheb_monomials(lambda x: f((x + 1) * u_hi / 2), -1.0, 1.0, n)
+        return _cheb_monomials(f, 0.0, u_hi, n)
 
     chosen = {}
     for key, f in (("h", H_exact), ("s", S_exact)):
         for n in range(1, MAX_DEGREE + 1):
-            c = fit(f)(n)
-            h = c if key == "h" else _cheb_monomials(H_exact, 0.0, u_hi, MAX_DEGREE)
-            s = c if key == "s" else _cheb_monomials(S_exact, 0.0, u_hi, MAX_DEGREE)
-            et, eK = errs(h, s)
+            c = fit(f, n)
+            h = c if key == "h" else fit(H_exact, MAX_DEGREE)
+            s = c if key == "s" else fit(S_exact, MAX_DEGREE)
+            et, eK = errs(h, s, norm)
             if et <= tol and eK <= tol:
                 chosen[key] = c
                 break
         else:
             raise ValueError(f"{m.eff.source}: the kinematics fit of {key.upper()}(u) on [0, {u_hi:.4g}] needs "
                              f"more than degree {MAX_DEGREE} for max_error = {max_error:g}")
-    et, eK = errs(chosen["h"], chosen["s"])
+    et, eK = errs(chosen["h"], chosen["s"], norm)
     return KinFits(u_hi, tuple(float(x) for x in chosen["h"]), tuple(float(x) for x in chosen["s"]),
-                   {"tip": et, "K": eK})
+                   {"tip": et, "K": eK}, norm)
 
 
 # ============================================================================ arc fit (inverse)
@@ -200,15 +243,23 @@ def g_exact(v):
 
 @dataclass(frozen=True)
 class ArcFit:
-    """g(v) = psi / sin psi, v = 1 - cos psi on [0, v_hi] (monomials in v)."""
+    """g(v) = psi / sin psi, v = 1 - cos psi on [0, v_hi] (monomials in v, or when ``norm`` in
+    x = 2 v / v_hi - 1)."""
 
     v_hi: float
     psi_hi: float
     g: tuple[float, ...]
     error: float
+    norm: bool = False
+
+    def var(self, prog: fx.Program, v: fx.Node) -> fx.Node:
+        if not self.norm:
+            return v
+        return prog.add(prog.mulc(v, 2.0 / self.v_hi), prog.const(-1.0), clip=(-1.0 - 1e-5, 1.0 + 1e-5))
 
     def describe(self) -> str:
-        return f"psi / sin psi as a polynomial of degree {len(self.g) - 1} in v = 1 - cos psi on [0, {self.v_hi:.4g}]"
+        var = f"x = 2 v / {self.v_hi:.4g} - 1" if self.norm else "v = 1 - cos psi"
+        return f"psi / sin psi as a polynomial of degree {len(self.g) - 1} in {var} (v in [0, {self.v_hi:.4g}])"
 
 
 def arc_fit(m: ef.EffectorModel, max_error: float) -> ArcFit:
@@ -221,10 +272,11 @@ def arc_fit(m: ef.EffectorModel, max_error: float) -> ArcFit:
     v = np.linspace(0, v_hi, 4001)
     ref = g_exact(v)
     for n in range(1, MAX_DEGREE + 1):
-        c = _cheb_monomials(g_exact, 0.0, v_hi, n)
-        e = float(np.max(np.abs(_polyval(c, v) - ref) / ref))
+        c, norm = _fit_in(g_exact, v_hi, n)
+        x = 2 * v / v_hi - 1 if norm else v
+        e = float(np.max(np.abs(_polyval(c, x) - ref) / ref))
         if e <= tol:
-            return ArcFit(v_hi, psi_hi, tuple(float(x) for x in c), e)
+            return ArcFit(v_hi, psi_hi, tuple(float(x_) for x_ in c), e, norm)
     raise ValueError(f"{m.eff.source}: the inverse's arc fit needs more than degree {MAX_DEGREE}")
 
 
@@ -423,16 +475,17 @@ def kinematics_rt(m: ef.EffectorModel, kf: KinFits, acts: list[ActuatorRt], jaco
     s, wx, wy = _q_nodes(prog, m, dl)
     u = prog.add(prog.mul(wx, wx), prog.mul(wy, wy))
     u.hi = min(u.hi, kf.u_hi)  # the true range (the interval of wx^2 + wy^2 over the hexagon's bounding box is wider)
-    H = prog.poly(u, kf.h)
-    S = prog.poly(u, kf.s)
+    xu = kf.var(prog, u)
+    H = prog.poly(xu, kf.h)
+    S = prog.poly(xu, kf.s)
     A = prog.mul(s, H)
     x, y, z = prog.mul(A, wx), prog.mul(A, wy), prog.mul(s, S)
     for name, node in (("x", x), ("y", y), ("z", z)):
         prog.output(name, node)
     if jacobian:
         M = dict(low=24)  # the Jacobian's products in 24 bits (its budget allows; docs/effector.md)
-        Hp = prog.poly(u, kf.dh, **M)
-        Sp = prog.poly(u, kf.ds, **M)
+        Hp = prog.poly(xu, kf.dh, **M)
+        Sp = prog.poly(xu, kf.ds, **M)
         B = prog.scale(prog.mul(s, Hp, **M), 1)
         C = prog.scale(prog.mul(s, Sp, **M), 1)
         for j in range(3):
@@ -449,6 +502,12 @@ def kinematics_rt(m: ef.EffectorModel, kf: KinFits, acts: list[ActuatorRt], jaco
 
 
 # ============================================================================ inverse programs
+#: trial evaluations the unreachable path may spend (docs/effector.md: from the clamped arc, with the parabola
+#: line search, 3 converge to within 3e-6 D of the nearest point on every target tried on eff3)
+NEWTON_EVALS = 3
+#: the Hessian is evaluated at the first steps only (while fewer evaluations than this were spent); the
+#: later steps reuse it
+NEWTON_HESSIANS = 2
 @dataclass
 class InverseRt:
     """The inverse's programs and constants (docs/effector.md, "The inverse")."""
@@ -471,11 +530,10 @@ class InverseRt:
     mid: tuple[str, ...]
     evals: int  # trial evaluations of the Newton iteration (line search included)
     span: tuple[float, ...]  # per MPAM, DL_MAX - DL_MIN: a step is clamped to it
+    e_dl: int = 0  # exponent of the inverse's dl raws (the box), all three MPAMs
+    hessians: int = NEWTON_HESSIANS  # the Hessian is computed while fewer evaluations than this were spent
 
 
-#: trial evaluations the unreachable path may spend (docs/effector.md: from the clamped arc, 3 converge on every
-#: target tried)
-NEWTON_EVALS = 3
 #: the aux values the Newton tip evaluation hands to its derivative evaluation
 AUX = ("s", "wx", "wy", "u", "H", "S", "A", "ex", "ey", "ez")
 
@@ -512,10 +570,12 @@ def inverse_rt(m: ef.EffectorModel, kf: KinFits, af: ArcFit, e_dl: int, dl_lo, d
     rni = pc.input("rn", rn.lo, rn.hi, rn.e)
     invi = pc.input("inv", inv.lo, inv.hi, inv.e)
     vi = pc.input("v", -1e-6, af.v_hi, v.e)
-    gv = pc.poly(vi, af.g)
+    gv = pc.poly(af.var(pc, vi), af.g)
     sv = pc.mul(rni, gv)
     k2 = pc.scale(pc.mul(gv, invi), 1)
-    wx, wy = pc.mul(k2, t[0]), pc.mul(k2, t[1])
+    # |w| = 2 psi <= 2 psi_hi: the interval of k2 t overestimates it by |t| / rn_min
+    wb = 2 * af.psi_hi * 1.001
+    wx, wy = pc.mul(k2, t[0], clip=(-wb, wb)), pc.mul(k2, t[1], clip=(-wb, wb))
     dls = [pc.lin([(1.0, sv), (-g.d * g.cos[j], wx), (-g.d * g.sin[j], wy)], -g.l0[j]) for j in range(3)]
     e_dls = max(d.e for d in dls)
     for j in range(3):
@@ -532,36 +592,7 @@ def inverse_rt(m: ef.EffectorModel, kf: KinFits, af: ArcFit, e_dl: int, dl_lo, d
     e_d2 = max(x.e for x in d2)
     for k in range(8):
         pk.output(f"d{k}", d2[k], "raw", e_d2)
-    # ---- Newton: tip and residual
-    pt = fx.Program("ntip")
-    M = dict(low=24)  # the iteration's tip in 24 bits: the answer's tip is the forward's of the pressures
-    dl = [pt.input(f"dl{j}", dl_lo[j], dl_hi[j], e_dl) for j in range(3)]
-    t = [pt.input(c_, -TB, TB, e_t) for c_ in ("tx", "ty", "tz")]
-    s = pt.lin([(g.M[0][j], dl[j]) for j in range(3)], g.c0[0], low=24)
-    wx = pt.lin([(g.M[1][j], dl[j]) for j in range(3)], g.c0[1], low=24)
-    wy = pt.lin([(g.M[2][j], dl[j]) for j in range(3)], g.c0[2], low=24)
-    u = pt.add(pt.mul(wx, wx, **M), pt.mul(wy, wy, **M))
-    u.hi = min(u.hi, kf.u_hi)
-    H = pt.poly(u, kf.h, **M)
-    S = pt.poly(u, kf.s, **M)
-    A = pt.mul(s, H, **M)
-    tip = [pt.mul(A, wx, **M), pt.mul(A, wy, **M), pt.mul(s, S, **M)]
-    e = [pt.sub(tip[i], t[i]) for i in range(3)]
-    vals = dict(zip(AUX, (s, wx, wy, u, H, S, A, e[0], e[1], e[2])))
-    for name in AUX:
-        pt.output(name, vals[name], "raw")
-    e_e = max(x.e for x in e)
-    for i, c_ in enumerate(("fx", "fy", "fz")):  # the residual at one exponent, for |e|^2
-        pt.output(c_, e[i], "raw", e_e)
-    # ---- Newton: gradient and Hessian in dl (half of those of |e|^2), from T = s Phi(w):
-    # with ew = w . e_xy, beta = H' ew + S' ez, alpha = H'' ew + S'' ez,
-    #   g_s = H ew + S ez,  g_a = s (H e_a + 2 w_a beta)
-    #   h_ss = H^2 u + S^2,  h_sa = w_a (s kappa + 2 beta) + H e_a,  kappa = H^2 + 2 H H' u + 2 S S'
-    #   h_ab = delta_ab rho + w_a w_b tau + sigma (w_a e_b + w_b e_a),
-    #   rho = s^2 H^2 + 2 s beta,  tau = 4 s (s lambda + alpha),  lambda = H H' + H'^2 u + S'^2,  sigma = 2 s H'
-    # (the Hessian in low precision: it only steers the iteration); then to dl with M = Ds P
-    M = dict(low=24)
-    L = dict(low=True)  # the Hessian only steers the iteration: 15 bits; the gradient in 24
+    # ---- Newton: tip and residual, gradient; in 24 bits (the last step) and in 15 (the coarse ones)
     # M = Ds P: each row of M divided by its largest entry (a power of two times the rest)
     Mrows = {"s": g.M[0], "x": g.M[1], "y": g.M[2]}
     Ds, Prow = {}, {}
@@ -569,29 +600,61 @@ def inverse_rt(m: ef.EffectorModel, kf: KinFits, af: ArcFit, e_dl: int, dl_lo, d
         big = max(row, key=abs)
         Ds[c_] = big if big != 0 else 1.0
         Prow[c_] = [x / Ds[c_] for x in row]
-    # gradient
-    pd = fx.Program("ngrad")
-    a = {n: pd.input(n, vals[n].lo, vals[n].hi, vals[n].e) for n in AUX}
-    s, wx, wy, u, H, S, A = (a[k] for k in ("s", "wx", "wy", "u", "H", "S", "A"))
-    ex, ey, ez = a["ex"], a["ey"], a["ez"]
-    Hp, Sp = pd.poly(u, kf.dh, **M), pd.poly(u, kf.ds, **M)
-    ew = pd.add(pd.mul(wx, ex, **M), pd.mul(wy, ey, **M))
-    beta = pd.add(pd.mul(Hp, ew, **M), pd.mul(Sp, ez, **M))
-    b2 = pd.scale(beta, 1)
-    gs = pd.add(pd.mul(H, ew, **M), pd.mul(S, ez, **M))
-    Hex, Hey = pd.mul(H, ex, **M), pd.mul(H, ey, **M)
-    gx = pd.mul(s, pd.add(Hex, pd.mul(wx, b2, **M)), **M)
-    gy = pd.mul(s, pd.add(Hey, pd.mul(wy, b2, **M)), **M)
-    gq = {"s": gs, "x": gx, "y": gy}
-    gt = {c_: pd.mulc(gq[c_], Ds[c_], low=24) for c_ in "sxy"}
-    gdl = [pd.lin([(Prow[c_][j], gt[c_]) for c_ in "sxy"], low=24) for j in range(3)]
+
+    def tip_program(name, low):
+        M = dict(low=low)
+        pt = fx.Program(name)
+        dl = [pt.input(f"dl{j}", dl_lo[j], dl_hi[j], e_dl) for j in range(3)]
+        t = [pt.input(c_, -TB, TB, e_t) for c_ in ("tx", "ty", "tz")]
+        s = pt.lin([(g.M[0][j], dl[j]) for j in range(3)], g.c0[0], low=low)
+        wx = pt.lin([(g.M[1][j], dl[j]) for j in range(3)], g.c0[1], low=low)
+        wy = pt.lin([(g.M[2][j], dl[j]) for j in range(3)], g.c0[2], low=low)
+        u = pt.add(pt.mul(wx, wx, **M), pt.mul(wy, wy, **M))
+        u.hi = min(u.hi, kf.u_hi)
+        xu = kf.var(pt, u, low)
+        H = pt.poly(xu, kf.h, **M)
+        S = pt.poly(xu, kf.s, **M)
+        A = pt.mul(s, H, **M)
+        tip = [pt.mul(A, wx, **M), pt.mul(A, wy, **M), pt.mul(s, S, **M)]
+        e = [pt.sub(tip[i], t[i]) for i in range(3)]
+        vals = dict(zip(AUX, (s, wx, wy, u, H, S, A, e[0], e[1], e[2])))
+        for name_ in AUX:
+            pt.output(name_, vals[name_], "raw")
+        e_e = max(x.e for x in e)
+        for i, c_ in enumerate(("fx", "fy", "fz")):  # the residual at one exponent, for |e|^2
+            pt.output(c_, e[i], "raw", e_e)
+        return pt, vals
+
+    def grad_program(name, vals, low):
+        M = dict(low=low)
+        pd = fx.Program(name)
+        a = {n: pd.input(n, vals[n].lo, vals[n].hi, vals[n].e) for n in AUX}
+        s, wx, wy, u, H, S, A = (a[k] for k in ("s", "wx", "wy", "u", "H", "S", "A"))
+        ex, ey, ez = a["ex"], a["ey"], a["ez"]
+        xu = kf.var(pd, u, low)
+        Hp, Sp = pd.poly(xu, kf.dh, **M), pd.poly(xu, kf.ds, **M)
+        ew = pd.add(pd.mul(wx, ex, **M), pd.mul(wy, ey, **M))
+        beta = pd.add(pd.mul(Hp, ew, **M), pd.mul(Sp, ez, **M))
+        b2 = pd.scale(beta, 1)
+        gs = pd.add(pd.mul(H, ew, **M), pd.mul(S, ez, **M))
+        Hex, Hey = pd.mul(H, ex, **M), pd.mul(H, ey, **M)
+        gx = pd.mul(s, pd.add(Hex, pd.mul(wx, b2, **M)), **M)
+        gy = pd.mul(s, pd.add(Hey, pd.mul(wy, b2, **M)), **M)
+        gq = {"s": gs, "x": gx, "y": gy}
+        gt = {c_: pd.mulc(gq[c_], Ds[c_], low=low) for c_ in "sxy"}
+        gdl = [pd.lin([(Prow[c_][j], gt[c_]) for c_ in "sxy"], low=low) for j in range(3)]
+        mid = {"Hp": Hp, "Sp": Sp, "ew": ew, "beta": beta, "Hex": Hex, "Hey": Hey}
+        return pd, gdl, mid
+
+    pt, vals = tip_program("ntip", 24)
+    pd, gdl, mid = grad_program("ngrad", vals, 24)
     e_g = max(x.e for x in gdl)
     for j in range(3):
         pd.output(f"g{j}", gdl[j], "raw", e_g)
-    mid = {"Hp": Hp, "Sp": Sp, "ew": ew, "beta": beta, "Hex": Hex, "Hey": Hey}
     for n_, node in mid.items():
         pd.output(n_, node, "raw")
-    # Hessian (in dl)
+    # Hessian (in dl), 15 bits
+    L = dict(low=True)
     ph = fx.Program("nhess")
     a = {n: ph.input(n, vals[n].lo, vals[n].hi, vals[n].e) for n in AUX}
     b_ = {n: ph.input(n, node.lo, node.hi, node.e) for n, node in mid.items()}
@@ -600,7 +663,8 @@ def inverse_rt(m: ef.EffectorModel, kf: KinFits, af: ArcFit, e_dl: int, dl_lo, d
     Hp, Sp, ew, beta, Hex, Hey = (b_[k] for k in ("Hp", "Sp", "ew", "beta", "Hex", "Hey"))
     b2 = ph.scale(beta, 1)
     pd_ = ph
-    Hpp, Spp = pd_.poly(u, kf.d2h, **L), pd_.poly(u, kf.d2s, **L)
+    xu = kf.var(pd_, u, True)
+    Hpp, Spp = pd_.poly(xu, kf.d2h, **L), pd_.poly(xu, kf.d2s, **L)
     H2 = pd_.mul(H, H, **L)
     HHp = pd_.mul(H, Hp, **L)
     hss = pd_.add(pd_.mul(H2, u, **L), pd_.mul(S, S, **L))
@@ -637,7 +701,7 @@ def inverse_rt(m: ef.EffectorModel, kf: KinFits, af: ArcFit, e_dl: int, dl_lo, d
     reach_dl = m.reach_tol / max(Kmax, 1e-30) / 2
     span = tuple(dl_hi[j] - dl_lo[j] for j in range(3))
     return InverseRt(e_t, TB, pa, n2_min, pb, af.v_hi, pc, e_dls, reach_dl, pk, corner_dl, pt, pd, ph, AUX,
-                     tuple(mid), evals, span)
+                     tuple(mid), evals, span, e_dl, NEWTON_HESSIANS)
 
 
 # ============================================================================ all of it

@@ -86,6 +86,15 @@ class Node:
 MAX_POST = 7
 
 
+def _range(vals: np.ndarray, h: float, x: Node) -> tuple[float, float]:
+    """A safe interval of a smooth function sampled at spacing h: the samples' range widened by the
+    largest change between neighbours and a relative margin."""
+    step = float(np.max(np.abs(np.diff(vals)))) if len(vals) > 1 else 0.0
+    span = float(np.max(np.abs(vals))) if len(vals) else 0.0
+    pad = step + 1e-9 * span + 1e-300
+    return float(np.min(vals)) - pad, float(np.max(vals)) + pad
+
+
 def _mul_kind(low) -> str:
     if low is True or low == 16:
         return "mul16"
@@ -195,7 +204,9 @@ class Program:
             self._memo[key] = self._add_node(Node("neg", (a,), -a.hi, -a.lo, a.e))
         return self._memo[key]
 
-    def add(self, a: Node, b: Node) -> Node:
+    def add(self, a: Node, b: Node, clip: tuple | None = None) -> Node:
+        """a + b; ``clip``: a tighter interval the caller knows holds the sum (interval arithmetic
+        overestimates correlated terms, and every bit it overestimates is a bit of precision lost)."""
         if a is self.zero:
             return b
         if b is self.zero:
@@ -205,6 +216,8 @@ class Program:
         if a.kind == "const":
             a, b = b, a
         lo, hi = a.lo + b.lo, a.hi + b.hi
+        if clip is not None:
+            lo, hi = max(lo, clip[0]), min(hi, clip[1])
         if lo == hi == 0:
             return self.zero
         e_need = exponent_for(max(abs(lo), abs(hi)))
@@ -223,7 +236,7 @@ class Program:
             acc = self.add(acc, t)
         return acc
 
-    def mul(self, a: Node, b: Node, low=False) -> Node:
+    def mul(self, a: Node, b: Node, low=False, clip: tuple | None = None) -> Node:
         """a * b (``mulhi``); ``low``: True (or 16) the 16-bit product of the high halves, 24 the product
         of the operands' top 24 bits (``mul24``)."""
         if a is self.zero or b is self.zero:
@@ -245,6 +258,8 @@ class Program:
             lo, hi = _imul(a.lo, a.hi, b.lo, b.hi)
             if a is b:
                 lo = max(lo, 0.0)
+            if clip is not None:
+                lo, hi = max(lo, clip[0]), min(hi, clip[1])
             self._memo[key] = self._add_node(_renormalized(Node(kind, (a, b), lo, hi, a.e + b.e + 32)))
         return self._memo[key]
 
@@ -306,14 +321,21 @@ class Program:
             acc = self.add(acc, t)
         return acc
 
-    def poly(self, x: Node, coefs: Sequence[float], low: bool = False) -> Node:
-        """sum coefs[k] x^k by Horner (coefs low order first)."""
+    def poly(self, x: Node, coefs: Sequence[float], low=False) -> Node:
+        """sum coefs[k] x^k by Horner (coefs low order first).  Each partial sum's interval is its range
+        over x's interval, sampled densely with a margin (interval Horner would grow with the degree)."""
         n = len(coefs) - 1
         while n > 0 and coefs[n] == 0:
             n -= 1
+        xs = np.linspace(x.lo, x.hi, 4097)
+        h = (x.hi - x.lo) / 4096
         v = self.const(coefs[n])
+        part = np.full_like(xs, coefs[n])
         for k in range(n - 1, -1, -1):
-            v = self.add(self.mul(v, x, low), self.const(coefs[k]))
+            prod = part * xs
+            nxt = prod + coefs[k]
+            part = nxt
+            v = self.add(self.mul(v, x, low, clip=_range(prod, h, x)), self.const(coefs[k]), clip=_range(nxt, h, x))
         return v
 
     def sqrt(self, a: Node) -> Node:
