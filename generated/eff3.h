@@ -12,23 +12,27 @@
  *               r_b = 0.00055 m, gap = 1.5e-05 m, alpha = 36 deg; fields dl, ddl_dp; tier surrogate;
  *               its error: dl 1.3e-07, ddl_dp 4.7e-07
  *   range       p_min = 0 Pa, p_max = 800000 Pa (each MPAM)
- *   kinematics  constant curvature; F1 = (1 - cos t)/t^2, F2 = sin t/t as a
- *               Taylor series of degree 4 in u = theta^2 <= 0.6482
+ *   kinematics  constant curvature; F1 = (1 - cos t)/t^2, F2 = sin t/t as
+ *               polynomials in u = theta^2 on u in [0, 0.6482]: H of degree 3, S of degree 4 (Chebyshev fits)
  *               (theta <= 0.7893 rad over the range)
- *   inverse     closed-form constant-curvature arc through the target (atan2, sqrt), clamped to
- *               the box of reachable length changes; when the tip it gives misses the target by
- *               more than REACH_TOL, a projected damped Gauss-Newton iteration (at most 20 steps,
- *               4 halvings each); pressures by each MPAM's explicit inverse
+ *   arithmetic  fixed point: int32 raws with exponents fixed at build time, float in and out; each
+ *               MPAM's surrogate evaluated from its coefficients as int32 (docs/effector.md, "In
+ *               real time")
+ *   inverse     the arc through the target in closed form (psi / sin psi as a polynomial of degree
+ *               5 in v = 1 - cos psi (v in [0, 0.307]); one sqrt, one reciprocal), reached when
+ *               its lengths lie in the box; each MPAM's inverse surrogate p(dl); an unreachable
+ *               target: projected Newton on |tip - t|^2 from the clamped arc (without one, the
+ *               nearest box corner), at most 3 tip evaluations
  *   real        float
  *   error       normalized (docs/effector.md: x, y, z by the largest tip displacement D,
  *               J by max |J|, dl per MPAM by max |dl|), against the mpmath reference,
  *               measured on the host build of this code over 4,096 pressure triples:
- *               x         1.4e-07
- *               y         1.2e-07
- *               z         3.7e-07
- *               J         3.2e-07
+ *               x         5.4e-08
+ *               y         3.2e-08
+ *               z         1.2e-07
+ *               J         7.2e-07
  *               dl        4.9e-08
- *               inverse   1.1e-06 (|forward(inverse(tip)) - tip| / D, 343 reachable tips)
+ *               inverse   1.4e-06 (|forward(inverse(tip)) - tip| / D, 343 reachable tips)
  *   workspace   D = 17.65 mm; lateral reach 15.75 mm;
  *               one MPAM at p_max: lateral 15.75 mm, z 37.81 mm (rest 45.00 mm)
  *
@@ -67,9 +71,7 @@ typedef struct {
 #define EFF3_DL3_MAX 1.6821309145598207e-07f
 #define EFF3_TIP_BOUND  0.1800006777048111f /* m, target coordinates are clamped to +-TIP_BOUND (UNREACHABLE) */
 #define EFF3_REACH_TOL  6.866480930511898e-07f /* m, a target this close to the closed-form tip is reached */
-#define EFF3_GN_MAX_ITER 20
-#define EFF3_GN_HALVINGS 4
-#define EFF3_GN_STEP_TOL 8.468532541883178e-09f /* m, Gauss-Newton stops below this step */
+#define EFF3_NEWTON_EVALS 3 /* unreachable target: tip evaluations of the Newton iteration, at most */
 
 /* The scalar members of eff3_tip (X-macro). */
 #define EFF3_FIELDS(X) X(x) X(y) X(z)

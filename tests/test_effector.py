@@ -313,26 +313,29 @@ def test_committed_header_records_errors(eff3):
 
 
 def test_committed_source_text():
-    """One translation unit, float only, no malloc, every MPAM function static; the forward path
-    (wrapper and kinematics) has no atan2, acos, sqrt and no division: the straight pose is ordinary."""
+    """One translation unit, float only, no malloc, every MPAM function static; fixed point inside
+    (docs/effector.md, "In real time"): the forward path (wrapper, MPAMs, kinematics) has no
+    trigonometric call, no square root and no division; the inverse has no trigonometric call either
+    (the arc by a polynomial), one square root and its divisions only in float helpers."""
     src = (GENERATED / "eff3.c").read_text()
     code = re.sub(r"/\*.*?\*/", " ", src, flags=re.S)
     assert not re.search(r"\bdouble\b", code)
     assert not re.search(r"\b(malloc|calloc|realloc|free)\s*\(", code)
     assert re.findall(r"^int (\w+)\(", code, flags=re.M) == ["eff3_forward", "eff3_inverse"]
-    assert re.search(r"^static int eff3_m0_forward\(", code, flags=re.M)
-    # the CasADi internals are named by CODEGEN_PREFIX at compile time (tests/test_emit_templates.py checks
-    # the preprocessed file); in the text, the kinematics block's CasADi body is its casadi_f0
-    assert "#define CODEGEN_PREFIX eff3_m0_ca_" in code and "#define CODEGEN_PREFIX eff3_ca_" in code
+    assert re.search(r"^static int eff3_m0_fwd\(", code, flags=re.M)
+    assert re.search(r"^static eff3_real eff3_m0_inv\(", code, flags=re.M)
+    assert not re.search(r"\b(atan2?f?|acosf?|asinf?|sinf?|cosf?|tanf?)\s*\(", code)
+    assert len(re.findall(r"\bsqrtf\s*\(", code)) == 1
 
-    def body(sig, start=0):
-        i = code.index(sig, start)
+    def body(sig):
+        i = code.index(sig)
         return code[i:code.index("\n}\n", i)]
 
-    kin = code.index("#define CODEGEN_PREFIX eff3_ca_")
-    fwd = body("int eff3_forward(") + body("static void eff3_kin_eval(") + body("static int casadi_f0(", kin)
-    assert not re.search(r"\b(atan2?f?|acosf?|sqrtf?)\s*\(", fwd)
+    fwd = body("int eff3_forward(") + body("static void eff3_kin(") + body("static int eff3_m0_fwd(")
+    assert not re.search(r"\bsqrtf?\s*\(", fwd)
     assert "/" not in fwd
+    # the products are the fixed-point helpers, not float arithmetic
+    assert "eff3_fx_mul" in fwd and not re.search(r"\beff3_real\s+\w+\s*=\s*[^;]*\*", body("static void eff3_kin("))
 
 
 def test_double_matches_reference(double3):

@@ -170,8 +170,8 @@ def _rt_header(eff, m, d) -> dict:
     if d.inv is not None:
         out["inv_txt"] = (f"the arc through the target in closed form ({d.af.describe()}; one sqrt, one "
                           f"reciprocal), reached when its lengths lie in the box; each MPAM's inverse surrogate p(dl); "
-                          f"an unreachable target: projected Newton on |tip - t|^2 from the better of the clamped arc "
-                          f"and the nearest box corner, at most {d.inv.evals} tip evaluations")
+                          f"an unreachable target: projected Newton on |tip - t|^2 from the clamped arc (without one, "
+                          f"the nearest box corner), at most {d.inv.evals} tip evaluations")
     return out
 
 

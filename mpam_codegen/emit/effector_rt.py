@@ -122,7 +122,7 @@ def source_data(eff: ef.EffectorScene, m: ef.EffectorModel, data: "rt.RtData") -
             "reach_lo_raw": [_raw(lo[j] - I.reach_dl, I.e_dls, math.floor) for j in range(3)],
             "reach_hi_raw": [_raw(hi[j] + I.reach_dl, I.e_dls, math.ceil) for j in range(3)],
             "span_lit": [repr(float(np.float32(I.span[j]))) + "f" for j in range(3)],
-            "span_bits": [f"0x{b:08x}UL" for b in span_bits],
+            "span_bits": [efx._int(b if b < 2 ** 31 else b - 2 ** 32) for b in span_bits],
             "span_raw": [efx._int(int(math.floor(float(np.float32(I.span[j])) / 2.0 ** e_dl))) for j in range(3)],
         }
         progs += [I.arc_a, I.arc_b, I.arc_c, I.ntip, I.ngrad, I.nhess, I.corners]

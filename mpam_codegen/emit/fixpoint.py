@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from mpam_codegen.tiers.fixpoint import Node, Program
+from mpam_codegen.tiers.fixpoint import Node, Program, is_unsigned
 
 
 def _int(v: int) -> str:
@@ -100,6 +100,8 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
             code = _int(round(n.value / 2.0 ** n.e))
         elif n.kind == "neg":
             code = f"-{ref(n.args[0])}"
+        elif n.kind == "shr":
+            code = shifted(ref(n.args[0]), n.k)
         elif n.kind == "add":
             a, b = (operand(x, s, n.e) for x, s in zip(n.args, n.shift))
             code = f"{U}ADD({a}, {b})"
@@ -130,11 +132,12 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
 
 
 def _signs(n: Node) -> str:
-    """"s" for an operand that may be negative (its sign is corrected), "u" for one known >= 0."""
+    """"s" for an operand that may be negative (its sign is corrected), "u" for one known >= 0 (its
+    interval starts clearly above 0: a value at 0 may round to -1)."""
     a = n.args[0]
     b = n.args[1]
-    sb = (n.raw_const < 0) if not isinstance(b, Node) else b.lo < 0
-    return ("s" if a.lo < 0 else "u") + ("s" if sb else "u")
+    ub = is_unsigned(n.raw_const) if not isinstance(b, Node) else is_unsigned(b)
+    return ("u" if is_unsigned(a) else "s") + ("u" if ub else "s")
 
 
 def variants(progs) -> tuple[list, list, list[int]]:

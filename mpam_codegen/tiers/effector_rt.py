@@ -368,20 +368,20 @@ def _horner_inputs(prog: fx.Program, col_e, raw) -> list[fx.Node]:
     return cols
 
 
-def _horner(prog: fx.Program, u: fx.Node, cols: list[fx.Node], deriv: bool):
+def _horner(prog: fx.Program, u: fx.Node, cols: list[fx.Node], deriv: bool, low=False):
     """value (and d value / du) of sum c_i u^i, the template's joint scheme."""
     n = len(cols) - 1
     v = cols[n]
     d = None
     if deriv and n >= 1:
         d = v
-        v = prog.add(prog.mul(v, u), cols[n - 1])
+        v = prog.add(prog.mul(v, u, low), cols[n - 1])
         for i in range(n - 2, -1, -1):
-            d = prog.add(prog.mul(d, u), v)
-            v = prog.add(prog.mul(v, u), cols[i])
+            d = prog.add(prog.mul(d, u, low), v)
+            v = prog.add(prog.mul(v, u, low), cols[i])
     else:
         for i in range(n - 1, -1, -1):
-            v = prog.add(prog.mul(v, u), cols[i])
+            v = prog.add(prog.mul(v, u, low), cols[i])
     return v, d
 
 
@@ -411,6 +411,7 @@ def actuator_rt(k: int, model, fit: PiecewiseFit, p_min: float, p_max: float, ja
     r = model.forward(np.array([p_min, fit.a, p_max]))
     dl_lo = float(min(r["dl"].min(), dl0.lo))
     dl_hi = float(max(r["dl"].max(), dl0.hi))
+    # two bits of headroom: the kinematics' linear forms (2 dl1 - dl2 - dl3, ...) are then exact
     e_dl = max(v.e, dl0.e, fx.exponent_for(max(abs(dl_lo), abs(dl_hi))))
     s1.output("dl", v, "raw", e_dl)
     s0.output("dl", dl0, "raw", e_dl)
@@ -472,7 +473,9 @@ def kinematics_rt(m: ef.EffectorModel, kf: KinFits, acts: list[ActuatorRt], jaco
         dl.append(prog.input(f"dl{j}", a.dl_lo, a.dl_hi, a.e_dl))
         if jacobian:
             ddl.append(prog.input(f"ddl{j}", a.ddl_lo, a.ddl_hi, a.e_ddl))
-    s, wx, wy = _q_nodes(prog, m, dl)
+    # two bits of headroom: the linear forms (2 dl1 - dl2 - dl3, ...) are then exact, and equal
+    # pressures give x = y = 0 exactly
+    s, wx, wy = _q_nodes(prog, m, [prog.coarsen(d, 2) for d in dl])
     u = prog.add(prog.mul(wx, wx), prog.mul(wy, wy))
     u.hi = min(u.hi, kf.u_hi)  # the true range (the interval of wx^2 + wy^2 over the hexagon's bounding box is wider)
     xu = kf.var(prog, u)

@@ -190,6 +190,12 @@ class Program:
         lo, hi = a.lo * 2.0 ** k, a.hi * 2.0 ** k
         return self._add_node(Node("scale", (a,), lo, hi, a.e + k, k=k))
 
+    def coarsen(self, a: Node, k: int) -> Node:
+        """a with its raw shifted right by k bits (exponent + k): headroom for sums that must be exact."""
+        if k <= 0 or a is self.zero:
+            return a
+        return self._add_node(Node("shr", (a,), a.lo, a.hi, a.e + k, k=k))
+
     def neg(self, a: Node) -> Node:
         if a is self.zero:
             return a
@@ -312,12 +318,14 @@ class Program:
                 sgn, k, x = g[0]
                 t = self.mulc(x, sgn * am * 2.0 ** k, low)
             else:
-                kmax = max(k for _, k, _ in g)
+                # the terms scaled up to the smallest power (exact when the inputs have headroom:
+                # 2 dl1 - dl2 - dl3 is 0 for equal dl)
+                kmin = min(k for _, k, _ in g)
                 inner = self.zero
                 for sgn, k, x in g:
-                    xs = self.scale(x, k - kmax)
+                    xs = self.scale(x, k - kmin)
                     inner = self.add(inner, xs if sgn > 0 else self.neg(xs))
-                t = self.mulc(inner, am * 2.0 ** kmax, low)
+                t = self.mulc(inner, am * 2.0 ** kmin, low)
             acc = self.add(acc, t)
         return acc
 
@@ -396,6 +404,8 @@ class Program:
                 vals[n.id] = vals[n.args[0].id]
             elif n.kind == "neg":
                 vals[n.id] = -vals[n.args[0].id]
+            elif n.kind == "shr":
+                vals[n.id] = vals[n.args[0].id] >> n.k
             elif n.kind == "add":
                 acc = np.zeros(shape, np.int64)
                 for x, s in zip(n.args, n.shift):
@@ -412,6 +422,7 @@ class Program:
                     b = vals[n.args[1].id]
                 else:
                     b = np.full(shape, n.raw_const, np.int64)
+                _check_unsigned(n, a, b)
                 if n.kind == "mul":
                     vals[n.id] = mulhi(a, b, n.k)
                 elif n.kind == "mul24":
@@ -448,8 +459,8 @@ class Program:
                 vals[n.id] = n.value
             elif n.kind == "scale":
                 vals[n.id] = vals[n.args[0].id] * 2.0 ** n.k
-            elif n.kind == "neg":
-                vals[n.id] = -vals[n.args[0].id]
+            elif n.kind in ("neg", "shr"):
+                vals[n.id] = -vals[n.args[0].id] if n.kind == "neg" else vals[n.args[0].id]
             elif n.kind == "add":
                 vals[n.id] = sum(x.value if x.kind == "const" else vals[x.id] for x in n.args)
             elif n.kind in ("mul", "mul16", "mul24"):
@@ -466,6 +477,27 @@ class Program:
 # ============================================================================ primitives
 def _wrap32(x: np.ndarray, n: Node) -> np.ndarray:
     return x
+
+
+#: an operand whose interval starts at least this far (relative to its bound) above 0 is multiplied as
+#: unsigned on the AVR (no sign correction)
+UNSIGNED_MARGIN = 2.0 ** -12
+
+
+def is_unsigned(x) -> bool:
+    """True for a product operand the AVR helpers treat as >= 0 (no sign correction)."""
+    if isinstance(x, Node):
+        return x.lo > UNSIGNED_MARGIN * x.bound
+    return x >= 0
+
+
+def _check_unsigned(n: Node, a: np.ndarray, b: np.ndarray) -> None:
+    if n.kind == "mul16":
+        return
+    ops = [(n.args[0], a)] + ([(n.args[1], b)] if isinstance(n.args[1], Node) else [])
+    for x, r in ops:
+        if is_unsigned(x) and r.size and np.min(r) < 0:
+            raise OverflowError(f"operand {x!r} of {n!r} is negative although its interval says >= 0")
 
 
 def _check_raw(r: np.ndarray, n: Node) -> None:
