@@ -1751,6 +1751,7 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
 }
 
 #define EFF3_NAUX 10
+#define EFF3_INV_E_DL -36  /* exponent of the dl raws <MPAM>_inv takes (benches use it) */
 #define EFF3_NEWTON_HESSIANS 2
 
 /* |r|^2 as a float from the residual's raws (exponent e of the square: twice theirs + 32): the

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from mpam_codegen.check import effector as ev
+from mpam_codegen.pipeline.effector import build_effector
 from mpam_codegen.spec import EffectorScene, load
 from mpam_codegen.version import __version__
 
@@ -29,27 +30,45 @@ def _ms(cycles: float) -> str:
     return f"{cycles / F_CPU * 1e3:.2f} ms"
 
 
-def render(eff: EffectorScene, r: dict, n_forward: int, n_reach: int, n_unreach: int) -> str:
-    """The markdown of the section from the figures of :func:`check.effector.measure_avr`."""
-    f, ir, iu = r["forward"], r["inverse_reachable"], r["inverse_unreachable"]
+def _row(label: str, inputs: str, target: int | None, st: dict) -> str:
+    met = "" if target is None else ("met" if st["max"] <= target else "**not met**")
+    tgt = "" if target is None else f"{target:,}"
+    return (f"| {label} | {inputs} | {tgt} | {st['min']:,} | {st['median']:,.0f} | {st['max']:,} | "
+            f"{_ms(st['max'])} | {met} |")
+
+
+def render(eff: EffectorScene, r: dict, n_forward: int | None = None, n_reach: int | None = None,
+           n_unreach: int | None = None) -> str:
+    """The markdown of the section from the figures of :func:`check.effector.measure_avr`: each call's
+    cycles beside its target (issue 16; a 1 kHz loop has 16,000 cycles)."""
+    T = ev.CYCLE_TARGETS
     rows = [
-        "| call | cycles min | median | max | max at 16 MHz |",
-        "|---|--:|--:|--:|--:|",
-        f"| forward{' + Jacobian' if eff.outputs.jacobian else ''}, {n_forward} pressure triples "
-        f"| {f['min']:,} | {f['median']:,.0f} | {f['max']:,} | {_ms(f['max'])} |",
+        "| call | inputs | target | cycles min | median | max | max at 16 MHz | |",
+        "|---|---|--:|--:|--:|--:|--:|---|",
+        _row(f"forward{' + Jacobian' if eff.outputs.jacobian else ''}",
+             f"{r['n_forward']:,} pressure triples (grid with the corners and P_c +- 1 ulp)",
+             T["forward"] if eff.outputs.jacobian else T["tip"], r["forward"]),
     ]
+    if "tip" in r:
+        rows.append(_row("tip alone (`jacobian = false` build)", f"the same {r['n_tip']:,} triples", T["tip"],
+                         r["tip"]))
     if eff.outputs.inverse:
         rows += [
-            f"| inverse, reachable tip, {n_reach} tips | {ir['min']:,} | {ir['median']:,.0f} | {ir['max']:,} "
-            f"| {_ms(ir['max'])} |",
-            f"| inverse, unreachable tip, {n_unreach} targets | {iu['min']:,} | {iu['median']:,.0f} "
-            f"| {iu['max']:,} | {_ms(iu['max'])} |",
+            _row("inverse, reachable tip", f"{r['n_reachable']} tips of random pressures", T["inverse_reachable"],
+                 r["inverse_reachable"]),
+            _row("inverse, unreachable tip", f"{r['n_unreachable']} targets in every direction",
+                 T["inverse_unreachable"], r["inverse_unreachable"]),
         ]
+        if "actuator_inverse" in r:
+            rows.append(_row("one MPAM's inverse (" + ", ".join(f"`{a}_inv`" for a in r["actuator_names"]) + ")",
+                             f"{r['n_actuator_inverse']} dl over its box", T["actuator_inverse"],
+                             r["actuator_inverse"]))
     return "\n".join([
         BEGIN,
-        f"Measured by `{REGENERATE}` (mpam_codegen {__version__}) on the committed `generated/{eff.name}.c`:",
+        f"Measured by `{REGENERATE}` (mpam_codegen {__version__}) on the committed `generated/{eff.name}.c`"
+        + (" and a `jacobian = false` build of the same scene" if "tip" in r else "") + ":",
         "simavr cycles of each call (Timer1 at clk/1, the empty call's overhead subtracted), exact",
-        "and repeatable.",
+        "and repeatable; the targets are issue 16's (a 1 kHz loop has 16,000 cycles).",
         "",
         *rows,
         "",
@@ -57,6 +76,18 @@ def render(eff: EffectorScene, r: dict, n_forward: int, n_reach: int, n_unreach:
         f"stack below the call {r['stack_bytes']} B (stack painting).",
         END,
     ])
+
+
+def measure(eff: EffectorScene, gen_dir: Path, work: Path, log: Callable[[str], None] = print) -> dict:
+    """The section's figures: the committed build, and a ``jacobian = false`` build of the scene (the tip
+    alone) made into ``work`` by the pipeline (cached actuators: seconds)."""
+    tip_dir = None
+    if eff.outputs.jacobian:
+        tip_dir = Path(work) / "tip_gen"
+        build_effector(eff.changed("outputs", jacobian=False), tip_dir, measure_errors=False,
+                       log=lambda *_: None)
+    log(f"[{eff.name}] effector on the atmega2560 in simavr ...")
+    return ev.measure_avr(eff, Path(gen_dir), Path(work), tip_gen_dir=tip_dir)
 
 
 def replace_section(doc: str, section: str, path: Path) -> str:
@@ -73,10 +104,8 @@ def write_section(spec, gen_dir: Path, doc_path: Path, log: Callable[[str], None
     if not isinstance(eff, EffectorScene) or eff.target.real != "float":
         raise EffectorDocError(f"{getattr(eff, 'source', spec)}: the effector AVR section needs a float "
                                "[effector] scene")
-    log(f"[{eff.name}] effector on the atmega2560 in simavr ...")
     with tempfile.TemporaryDirectory(prefix="mpam_effdoc_") as tmp:
-        r = ev.measure_avr(eff, Path(gen_dir), Path(tmp), n=n, n_inverse=n_inverse)
-    text = replace_section(doc_path.read_text(encoding="utf-8"),
-                           render(eff, r, r["n_forward"], r["n_reachable"], r["n_unreachable"]), doc_path)
+        r = measure(eff, Path(gen_dir), Path(tmp), log)
+    text = replace_section(doc_path.read_text(encoding="utf-8"), render(eff, r), doc_path)
     doc_path.write_text(text, encoding="utf-8")
     return doc_path
