@@ -50,7 +50,7 @@ OBJ_SIM  := $(OUT)/obj-sim
 HEX      := $(OUT)/controller.hex
 ELF      := $(OUT)/controller.elf
 SIM_ELF  := $(OUT)/controller_sim.elf
-DEPS     := $(SRC_DIR)/controller.c $(SRC_DIR)/config.h $(GEN)/$(SCENE).h $(SRC_DIR)/Makefile
+DEPS     := $(SRC_DIR)/controller.c $(SRC_DIR)/config.h $(SRC_DIR)/../common/serial.h $(GEN)/$(SCENE).h $(SRC_DIR)/Makefile
 
 HOSTCC   ?= gcc
 SIMAVR_CFLAGS ?= $(shell pkg-config --cflags simavr 2>/dev/null || echo -I/usr/include/simavr)
