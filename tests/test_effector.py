@@ -537,7 +537,7 @@ def test_avr_inverse(avr_run, m3):
     err = float(np.max(np.linalg.norm(back - T[:40], axis=1)) / D)
     cyc = np.array([r["cycles"] for r in run.inverse])
     REPORT["AVR cycles per inverse"] = (f"reachable: median {int(np.median(cyc[:40]))}, max {cyc[:40].max()}; "
-                                        f"unreachable (Gauss-Newton): median {int(np.median(cyc[40:45]))}, "
+                                        f"unreachable (Newton): median {int(np.median(cyc[40:45]))}, "
                                         f"max {cyc[40:45].max()}; round trip error {err:.1e} D")
     print(f"\neff3 AVR inverse: {REPORT['AVR cycles per inverse']}")
     assert err <= 1e-5

@@ -247,18 +247,17 @@ def test_cached_build_returns_what_the_fresh_build_returned(tmp_path, monkeypatc
 
 
 @needs_gcc
-def test_committed_eff3_internals_prefixed_and_forward_path_plain():
-    """generated/eff3.c as the compiler sees it (preprocessed): the CasADi internals of each block
-    carry its prefix (none is left as casadi_f0 or _f0), and the forward path (wrapper, kinematics
-    evaluation, the kinematics' CasADi body) has no atan2, acos, sqrt and no division."""
+def test_committed_eff3_internals_static_and_forward_path_plain():
+    """generated/eff3.c as the compiler sees it (preprocessed): the fixed-point build (docs/effector.md,
+    "In real time") has no CasADi internals left, defines only eff3_forward and eff3_inverse, and its
+    forward path (wrapper, the MPAMs' fixed-point surrogates, the kinematics) has no atan2, acos, sqrt
+    and no division."""
     gen = Path(pa.__file__).resolve().parents[2] / "generated"
     r = subprocess.run(["gcc", "-std=c99", "-E", "-P", "-I", str(gen), str(gen / "eff3.c")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     code = r.stdout
-    assert not re.search(r"\b(casadi_f\d+|_f\d+|_s\d+)\s*\(", code)
-    assert re.search(r"^static int eff3_m0_ca_f0\(", code, flags=re.M)
-    assert re.search(r"^static int eff3_ca_f0\(", code, flags=re.M)
+    assert not re.search(r"\b(casadi_\w+|_f\d+|_s\d+)\s*\(", code)
     # definitions only (the header's prototypes are in the preprocessed text too)
     assert re.findall(r"^int (\w+)\([^;{]*\)\s*\{", code, flags=re.M) == ["eff3_forward", "eff3_inverse"]
 
@@ -266,7 +265,7 @@ def test_committed_eff3_internals_prefixed_and_forward_path_plain():
         i = code.index(sig)
         return code[i:code.index("\n}\n", i)]
 
-    fwd = (body("int eff3_forward(const eff3_real p[3], eff3_tip *out)\n{") + body("static void eff3_kin_eval(")
-           + body("static int eff3_ca_f0("))
+    fwd = (body("int eff3_forward(const eff3_real p[3], eff3_tip *out)\n{") + body("static void eff3_kin(")
+           + body("static int eff3_m0_fwd("))
     assert not re.search(r"\b(atan2?f?|acosf?|sqrtf?)\s*\(", fwd)
     assert "/" not in fwd
