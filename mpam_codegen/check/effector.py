@@ -208,7 +208,8 @@ def actuator_inverse_cycles(eff, gen_dir: Path, work: Path, n: int = 257, timeou
     src.write_text(_ACT_BENCH % {"name": name, "tables": "\n".join(tables), "calls": "\n    ".join(calls)},
                    encoding="utf-8")
     elf = work / f"{name}_actinv.elf"
-    verify_avr._cc([*(f for f in verify_avr.TARGET.cflags if f != "-fstack-usage"), "-Wno-unused-function", f"-I{gen_dir}", str(src), "-o", str(elf),
+    flags = [f for f in verify_avr.TARGET.cflags if f != "-fstack-usage"]  # no .su in the working directory
+    verify_avr._cc([*flags, "-Wno-unused-function", f"-I{gen_dir}", str(src), "-o", str(elf),
                     *verify_avr.TARGET.ldlibs], f"actuator inverse bench for {name}")
     proc = runner.run(verify_avr.TARGET.run_command(elf), timeout=timeout, text=False,
                       packages=verify_avr.APT_PACKAGES)

@@ -41,7 +41,8 @@ import numpy as np
 
 from mpam_codegen.physics import reference
 from mpam_codegen.physics.model import Model, round_up
-from mpam_codegen.spec.effector import DEFAULT_PHASES, EffectorOutputs, EffectorScene, is_effector_data  # noqa: F401,E501  (re-exported)
+from mpam_codegen.spec.effector import (DEFAULT_PHASES, EffectorOutputs, EffectorScene,  # noqa: F401 (re-exported)
+                                        is_effector_data)
 from mpam_codegen.spec.scene import SceneError, _fmt
 
 #: the tip may not turn by 2 pi or more (the backbone would wind over itself)
