@@ -143,6 +143,11 @@ class ActuatorCode:
     inv_pieces: tuple[InversePiece, ...]
     nodes: NodeTableCode | None = None  # the newton tier's first guess (its C entry is s1_fn)
 
+    @property
+    def zero(self) -> str:
+        """0 as a literal of the real type (MISRA C:2012 rule 10.3: no int assigned to a real)."""
+        return "0.0f" if self.real == "float" else "0.0"
+
 
 @dataclass
 class Emitted:
@@ -173,8 +178,9 @@ def real_key(x: float, real: str) -> int:
 
 
 def key_lit(x: float, real: str) -> str:
-    """:func:`real_key` as a C integer literal of the key type."""
-    return f"{real_key(x, real)}{'L' if real == 'float' else 'LL'}"
+    """:func:`real_key` as a C integer literal of the key type: unsuffixed, so that its type is the
+    smallest of int, long, long long that holds it (MISRA C:2012 rule 10.3: no wider type)."""
+    return f"{real_key(x, real)}"
 
 
 def _below(x: float, real: str) -> float:
@@ -278,7 +284,7 @@ def _inverse_data(scene: Scene, model: Model, tier: Tier,
             f = tier.inv1
             out.append(InversePiece(1, fn=f.name(), sz_arg=max(f.sz_arg(), 1), sz_res=max(f.sz_res(), 2),
                                     sz_iw=max(f.sz_iw(), 1), sz_w=max(f.sz_w(), 1), rising=dl_phi > dl_plo,
-                                    window=f"{search_window(scene, model)}{'L' if real == 'float' else 'LL'}",
+                                    window=f"{search_window(scene, model)}",
                                     **common))
     nums = {"dl_min_lit": L(dl_min), "dl_max_lit": L(dl_max), "inv_p_at_min": L(p_at_min),
             "inv_p_at_max": L(p_at_max), "key_dl_min": K(dl_min), "key_dl_max": K(dl_max)}
@@ -370,7 +376,7 @@ def emit_scene(scene: Scene, model: Model | None = None, tier: Tier | None = Non
         sign_mask=f"{hex(1 << (bits - 1))}{suffix}", key_inf=K(math.inf), key_p_min=K(lo), key_p_max=K(hi),
         key_p_c=K(pc_real) if pc_real is not None else None,
         s1_sz_res=max([len(s1_outputs), 1] + ([tier.s1.sz_res()] if use_s1 and tier.s1 is not None else [])),
-        s1_dl_slot=s1_dl_slot, step_cap=f"{1 << 30}{'L' if real == 'float' else 'LL'}",
+        s1_dl_slot=s1_dl_slot, step_cap=f"{1 << 30}",
         sz_arg=sz("sz_arg", 1), sz_res=max(sz("sz_res", len(scene.outputs.fields)), len(s1_outputs)),
         sz_iw=sz("sz_iw", 1),
         sz_w=sz("sz_w", 1),

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .misra_c import casadi_misra
+
 MATH_FUNCS = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "sqrt", "exp",
               "log", "log10", "pow", "fabs", "floor", "ceil", "fmin", "fmax", "fmod", "copysign", "erf",
               "round", "trunc", "hypot", "cbrt", "log1p", "expm1", "asinh", "acosh", "atanh")
@@ -133,6 +135,7 @@ def clean_casadi(code: str, prefix: str, keep: set[str], external_refs: str, rea
         lines.append(line)
     code = "".join(lines)
     code = re.sub(r"\n{3,}", "\n\n", code)
+    code = casadi_misra(code)
     if real == "float":
         code = to_float(code)
     return code
@@ -197,6 +200,9 @@ def casadi_code(functions: list[ca.Function], prefix: str, real: str, wrapper_re
     raw = re.sub(r"#ifndef casadi_real\n#define casadi_real \w+\n#endif\n", "", raw)
     raw = re.sub(r"#ifndef casadi_int\n#define casadi_int \w+\n#endif\n", "", raw)
     raw = raw.replace("#include <math.h>\n", "")
+    # no file-scope identifier that begins with "_" (C99 7.1.3; clang -Wreserved-identifier)
+    raw = raw.replace("_CASADI_NAMESPACE_CONCAT", "CASADI_NAMESPACE_CONCAT2")
+    raw = raw.replace("#define CASADI_PREFIX(ID) _ ## ID", f"#define CASADI_PREFIX(ID) {prefix}_cs_ ## ID")
     keep = {f.name() for f in functions}
     return clean_casadi(raw, f"{prefix}_internal", keep, wrapper_refs, real)
 

@@ -40,7 +40,8 @@ _AVR = "gcc-avr avr-libc simavr"
 DEBIAN_PACKAGES: Mapping[str, str] = {
     "gcc": "gcc", "cc": "gcc", "make": "make", "objcopy": "binutils",
     "avr-gcc": _AVR, "avr-size": _AVR, "avr-nm": _AVR, "avr-objdump": _AVR, "avr-objcopy": _AVR,
-    "simavr": _AVR, "avr-libc": _AVR,
+    "simavr": _AVR, "avr-libc": _AVR, "nm": "binutils",
+    "cppcheck": "cppcheck", "clang": "clang",   # the static checks of issue 15 (check/misra.py)
 }
 
 

@@ -253,6 +253,20 @@ def surrogate_tier(scene: Scene, model: Model, start: dict | None = None) -> Tie
 
 
 # ============================================================================ inverse surrogate
+def _nodes(m: int) -> np.ndarray:
+    return np.cos(np.pi * (np.arange(m) + 0.5) / m)[::-1]
+
+
+def _fit_cheb(K: int, n: int, a: float, b: float, fld: str, values) -> list[np.ndarray]:
+    """Chebyshev coefficients (in u in [-1, 1]) per piece, interpolating ``values`` at n + 1
+    Chebyshev points of each piece (the inverse surrogate's fit, as it was built in issue 16)."""
+    h = (b - a) / K
+    xs = _nodes(n + 1)
+    ps = np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)])
+    f = values(ps)[fld].reshape(K, n + 1)
+    return [cheb.chebfit(xs, f[j], n) for j in range(K)]
+
+
 def _inv_cost(K: int, n: int) -> float:
     return n * (COST["mul"] + COST["add"]) + (n + 1) * COST["lpm"]
 
@@ -289,7 +303,7 @@ def fit_inverse(scene: Scene, model: Model, budget: float | None = None) -> Piec
                 break
             if best is not None and _inv_cost(K, n) >= best[0]:
                 continue
-            cs = _fit_pieces(K, n, lo, hi, "p", None, p_of)
+            cs = _fit_cheb(K, n, lo, hi, "p", p_of)
             h = (hi - lo) / K
             y = (dense - lo) / h
             k = np.clip(y.astype(int), 0, K - 1)
