@@ -34,6 +34,7 @@ from mpam_codegen.pipeline.library import build_library
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 from mpam_codegen.reports.effector_doc import write_section as write_effector_section
+from mpam_codegen.reports import misra as misra_report
 from mpam_codegen.calibrate import fit as fit_mod
 from mpam_codegen.check import verify as verify_mod
 from mpam_codegen.reports.fit_plot import plot_fit
@@ -166,6 +167,12 @@ def cmd_avr(args) -> int:
     return 0
 
 
+def cmd_misra(args) -> int:
+    """docs/misra.md from the checks of check/misra.py on generated/ (--check: fail when it is stale)."""
+    print(misra_report.write(Path(args.out), Path(args.gen), check=args.check))
+    return 0
+
+
 def cmd_verify(args) -> int:
     """The checks of docs/verify.md on the emitted pair of a scene; exit status 1 when one fails."""
     sc = scene_mod.load(args.scene)
@@ -228,6 +235,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="page whose generated section gets the effector scenes' AVR figures")
     v.add_argument("--gen", default="generated", help="folder of the emitted effector C measured (default: generated)")
     v.set_defaults(func=cmd_avr)
+
+    mi = sub.add_parser("misra", help="cppcheck's MISRA C:2012 addon and strict compiler warnings on generated/, "
+                                      "write the deviation record docs/misra.md")
+    mi.add_argument("--out", default="docs/misra.md")
+    mi.add_argument("--gen", default="generated", help="folder of the emitted C checked (default: generated)")
+    mi.add_argument("--check", action="store_true", help="write nothing; fail when the page is stale")
+    mi.set_defaults(func=cmd_misra)
 
     bn = sub.add_parser("bench", help="speed against error for every tier and variant: host ns, AVR cycles, "
                                       "baselines; writes docs/bench.md and Pareto plots")

@@ -165,6 +165,7 @@ def file_scope_reserved(c_text: str) -> list[str]:
     """Identifiers defined at file scope (functions, objects, macros) that begin with ``_``."""
     names = set(re.findall(r"^\s*#\s*define\s+(_\w+)", c_text, re.M))
     names |= set(re.findall(r"^(?:static\s+)?(?:inline\s+)?(?:const\s+)?\w+[\s*]+(_\w+)\s*[\[(=;]", c_text, re.M))
+    names.discard("__attribute__")
     return sorted(names)
 
 
