@@ -110,7 +110,8 @@ def test_source_contract(key, tmp_path_factory):
         assert not re.search(r"\b(while|goto)\b", body), f"{fname}: while/goto"
         for cond, step in re.findall(r"\bfor\s*\([^;]*;([^;]*);([^)]*)\)", body):
             # a counting loop: i < bound (sizes and sparsity indices of the CasADi runtime) with ++i, or down
-            m = re.match(r"\s*(\w+)\s*([<>!])=?\s*\S", cond)
+            cond = re.sub(r"^\s*\(!\w+\)\s*&&", "", cond)  # a loop-control flag first: (!found) && (n < 40) ...
+            m = re.match(r"\s*\(?\s*(\w+)\s*([<>!])=?\s*\S", cond)  # "(n < 40) && ..." too
             v = m.group(1) if m else ""
             inc = rf"\+\+{v}|{v}\+\+|{v}\s*\+=\s*1" if m and m.group(2) in "<!" else rf"--{v}|{v}--|{v}\s*-=\s*1"
             assert m and re.fullmatch(rf"\s*({inc})\s*", step), f"{fname}: not a counting loop: for (...; {cond}; {step})"
