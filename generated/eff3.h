@@ -10,7 +10,7 @@
  *   geometry    offset = 0.0075 m, phases = 0, 120, 240 deg
  *   actuators   eff3_m0 (MPAM 1, 2, 3): l0 = 0.045 m, E = 900000 Pa, nu = 0.4999, r_i = 0.00025 m,
  *               r_b = 0.00055 m, gap = 1.5e-05 m, alpha = 36 deg; fields dl, ddl_dp; tier surrogate;
- *               its error: dl 1.3e-07, ddl_dp 4.7e-07
+ *               its error: dl 3.8e-07, ddl_dp 2.4e-07
  *   range       p_min = 0 Pa, p_max = 800000 Pa (each MPAM)
  *   kinematics  constant curvature; F1 = (1 - cos t)/t^2, F2 = sin t/t as
  *               polynomials in u = theta^2 on u in [0, 0.6482]: H of degree 3, S of degree 4 (Chebyshev fits)
@@ -25,14 +25,16 @@
  *               nearest box corner), at most 3 tip evaluations
  *   real        float
  *   error       normalized (docs/effector.md: x, y, z by the largest tip displacement D,
- *               J by max |J|, dl per MPAM by max |dl|), against the mpmath reference,
- *               measured on the host build of this code over 4,096 pressure triples:
- *               x         5.4e-08
- *               y         3.2e-08
- *               z         1.2e-07
- *               J         7.2e-07
- *               dl        4.9e-08
- *               inverse   1.4e-06 (|forward(inverse(tip)) - tip| / D, 343 reachable tips)
+ *               J by max |J|, dl per MPAM by max |dl|): the larger of a grid of 4,096 pressure
+ *               triples against the mpmath reference and 200,000 random triples against a double
+ *               build of this end-effector (itself within 9.6e-16 of mpmath), times a margin of 2
+ *               (docs/verify.md), rounded up:
+ *               x         1.2e-07
+ *               y         7.2e-08
+ *               z         2.4e-07
+ *               J         1.9e-06
+ *               dl        1.2e-07
+ *               inverse   3.2e-06 (|forward(inverse(tip)) - tip| / D)
  *   workspace   D = 17.65 mm; lateral reach 15.75 mm;
  *               one MPAM at p_max: lateral 15.75 mm, z 37.81 mm (rest 45.00 mm)
  *

@@ -3,9 +3,9 @@
  * Tier: surrogate (contact stage: dl 48 pieces x degree 2, beta 32 pieces x degree 2, dr 48
  *             pieces x degree 2, p_o 48 pieces x degree 2, ddl_dp 96 pieces x degree 2, dbeta_dp 64
  *             pieces x degree 2; coefficients in program memory on the AVR)
- *             auto chose surrogate: estimated 6,500 AVR cycles worst case (static cost model;
+ *             auto chose surrogate: estimated 7,500 AVR cycles worst case (static cost model;
  *             measured figures: docs/avr.md), max normalized error 4.9e-07 on the grid <= max_error
- *             2e-06; also met the budget: newton: estimated 13,000 AVR cycles, error 3.9e-07.
+ *             2e-06; also met the budget: newton: estimated 12,900 AVR cycles, error 3.9e-07.
  * The CasADi-generated internals come first (all static), then the wrapper
  * that implements docs/contract.md: range and non-finite handling, the stage,
  * the struct.
@@ -98,78 +98,147 @@ static int mpam60_s0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return casadi_f0(arg, res, iw, w, mem);
 }
 
-/* mpam60_inv1:(dl)->(p,v) */
+/* mpam60_inv1:(dl)->(p,v,dpdl) */
 static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   (void)iw; (void)w; (void)mem;
-  casadi_real a0, a1, a2, a3, a4, a5, a6;
-  a0=3.5816582234952125e+02f;
-  a1=-2.6967233145831582e+01f;
-  a2=arg[0]? arg[0][0] : 0;
-  a3=2.2428411314834306e-07f;
-  a2=(a2-a3);
-  a1=(a1*a2);
-  a3=1.8090200185359326e+00f;
-  a4=1.f;
-  a5=8.0902001853593253e-01f;
-  a6=1.3483616572915791e+01f;
-  a6=(a6*a2);
-  a5=(a5+a6);
-  a6=-9.9999899999999997e-01f;
-  a5=casadi_fmax(a5,a6);
-  a6=9.9999899999999997e-01f;
-  a5=casadi_fmin(a5,a6);
-  a6=(a4+a5);
-  a3=(a3*a6);
-  a1=(a1/a3);
-  a3=(a4-a5);
-  a5=(a4+a5);
-  a3=(a3/a5);
-  a3=(float)sqrtf(a3);
-  a5=3.2491685213364913e-01f;
-  a3=(a3+a5);
-  a1=(a1/a3);
-  a3=1.9274459512872930e-01f;
-  a1=(a1/a3);
-  a0=(a0*a1);
-  a3=5.5335040274559071e+02f;
-  a0=(a0+a3);
-  a0=(a0*a1);
-  a3=-5.1821784263675734e+04f;
-  a0=(a0+a3);
-  a0=(a0*a1);
-  a3=-4.0313581424014291e+02f;
-  a0=(a0+a3);
-  a0=(a0*a1);
-  a3=7.1087293439358054e+05f;
-  a0=(a0+a3);
-  a0=(a0*a1);
-  a3=-8.0981488357073069e+05f;
-  a0=(a0+a3);
-  a0=(a0*a1);
-  a3=-6.0213555856400926e+04f;
-  a0=(a0+a3);
-  a4=(a4-a1);
-  a3=-7.8753382282130467e-05f;
-  a3=(a3*a1);
-  a5=-8.7529870846047360e-04f;
-  a3=(a3+a5);
-  a3=(a3*a1);
-  a5=2.1266673141417118e-03f;
-  a3=(a3+a5);
-  a3=(a3*a1);
-  a5=3.7459127120963630e-02f;
-  a3=(a3+a5);
-  a3=(a3*a1);
-  a5=3.0750597005471719e-01f;
-  a3=(a3+a5);
-  a3=(a3*a1);
-  a5=9.9999999999999989e-01f;
-  a3=(a3+a5);
-  a4=(a4*a3);
-  a0=(a0/a4);
-  a0=(-a0);
-  if (res[0]!=0) res[0][0]=a0;
-  if (res[1]!=0) res[1][0]=a1;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+  casadi_real a24, a25, a26, a27, a28;
+  a00=3.5816582234952125e+02f;
+  a01=-2.6967233145831582e+01f;
+  a02=arg[0]? arg[0][0] : 0;
+  a03=2.2428411314834306e-07f;
+  a02=(a02-a03);
+  a03=(a01*a02);
+  a04=1.8090200185359326e+00f;
+  a05=1.f;
+  a06=8.0902001853593253e-01f;
+  a07=1.3483616572915791e+01f;
+  a02=(a07*a02);
+  a06=(a06+a02);
+  a02=-9.9999899999999997e-01f;
+  a08=casadi_fmax(a06,a02);
+  a09=9.9999899999999997e-01f;
+  a10=casadi_fmin(a08,a09);
+  a11=(a05+a10);
+  a11=(a04*a11);
+  a03=(a03/a11);
+  a12=(a05-a10);
+  a10=(a05+a10);
+  a12=(a12/a10);
+  a13=(float)sqrtf(a12);
+  a14=3.2491685213364913e-01f;
+  a14=(a13+a14);
+  a15=(a03/a14);
+  a16=1.9274459512872930e-01f;
+  a16=(a15/a16);
+  a00=(a00*a16);
+  a17=5.5335040274559071e+02f;
+  a00=(a00+a17);
+  a17=(a00*a16);
+  a18=-5.1821784263675734e+04f;
+  a17=(a17+a18);
+  a18=(a17*a16);
+  a19=-4.0313581424014291e+02f;
+  a18=(a18+a19);
+  a19=(a18*a16);
+  a20=7.1087293439358054e+05f;
+  a19=(a19+a20);
+  a20=(a19*a16);
+  a21=-8.0981488357073069e+05f;
+  a20=(a20+a21);
+  a21=(a20*a16);
+  a22=-6.0213555856400926e+04f;
+  a21=(a21+a22);
+  a05=(a05-a16);
+  a22=-7.8753382282130467e-05f;
+  a22=(a22*a16);
+  a23=-8.7529870846047360e-04f;
+  a22=(a22+a23);
+  a23=(a22*a16);
+  a24=2.1266673141417118e-03f;
+  a23=(a23+a24);
+  a24=(a23*a16);
+  a25=3.7459127120963630e-02f;
+  a24=(a24+a25);
+  a25=(a24*a16);
+  a26=3.0750597005471719e-01f;
+  a25=(a25+a26);
+  a26=(a25*a16);
+  a27=9.9999999999999989e-01f;
+  a26=(a26+a27);
+  a27=(a05*a26);
+  a21=(a21/a27);
+  a28=(-a21);
+  if (res[0]!=0) res[0][0]=a28;
+  if (res[1]!=0) res[1][0]=a16;
+  a28=1.8582405494188372e+03f;
+  a01=(a01/a11);
+  a03=(a03/a11);
+  a11=(a08<=a09);
+  a09=(a09<=a08);
+  a09=(a11+a09);
+  a11=(a11/a09);
+  a09=(a02<=a06);
+  a06=(a06<=a02);
+  a06=(a09+a06);
+  a09=(a09/a06);
+  a07=(a07*a09);
+  a11=(a11*a07);
+  a04=(a04*a11);
+  a03=(a03*a04);
+  a01=(a01-a03);
+  a01=(a01/a14);
+  a15=(a15/a14);
+  a14=(a11/a10);
+  a12=(a12/a10);
+  a12=(a12*a11);
+  a14=(a14+a12);
+  a13=(2.f*a13);
+  a14=(a14/a13);
+  a15=(a15*a14);
+  a01=(a01+a15);
+  a28=(a28*a01);
+  a28=(a16*a28);
+  a15=5.1882129267081396e+00f;
+  a15=(a15*a01);
+  a00=(a00*a15);
+  a28=(a28+a00);
+  a28=(a16*a28);
+  a17=(a17*a15);
+  a28=(a28+a17);
+  a28=(a16*a28);
+  a18=(a18*a15);
+  a28=(a28+a18);
+  a28=(a16*a28);
+  a19=(a19*a15);
+  a28=(a28+a19);
+  a28=(a16*a28);
+  a20=(a20*a15);
+  a28=(a28+a20);
+  a28=(a28/a27);
+  a21=(a21/a27);
+  a27=-4.0858931597813705e-04f;
+  a27=(a27*a01);
+  a27=(a16*a27);
+  a22=(a22*a15);
+  a27=(a27+a22);
+  a27=(a16*a27);
+  a23=(a23*a15);
+  a27=(a27+a23);
+  a27=(a16*a27);
+  a24=(a24*a15);
+  a27=(a27+a24);
+  a16=(a16*a27);
+  a25=(a25*a15);
+  a16=(a16+a25);
+  a05=(a05*a16);
+  a26=(a26*a15);
+  a05=(a05-a26);
+  a21=(a21*a05);
+  a28=(a28-a21);
+  a28=(-a28);
+  if (res[2]!=0) res[2][0]=a28;
   return 0;
 }
 
@@ -728,22 +797,34 @@ static int mpam60_reached(int32_t k, mpam60_real dl)
     return mpam60_dl1(k) <= dl;
 }
 
-/* The lowest key in [1198208399L, 1229148160L] whose forward dl has reached dl, from the key of a
- * first guess: doubling steps away from it, then bisection (each loop at most 40 passes; the steps stop doubling at 2^30).  The
- * forward has reached dl at the top of the piece (dl lies in the piece's range of displacements). */
-static mpam60_real mpam60_search(mpam60_real dl, mpam60_real guess)
+/* The lowest key in [1198208399L, 1229148160L] whose forward dl has reached dl, from a first guess
+ * and dp/ddl there: one step of Newton on the forward's own dl, the window of 16L keys either side of
+ * it, then bisection; if the answer lies outside the window, doubling steps away from it first.
+ * Each loop at most 40 passes; the steps stop doubling at 2^30. */
+static mpam60_real mpam60_search(mpam60_real dl, mpam60_real guess, mpam60_real dpdl)
 {
-    int32_t lo, hi, step, k = mpam60_key(guess);
+    int32_t lo, hi, step, c, k = mpam60_key(guess);
     int n;
     if (!(k >= 1198208399L))
         k = 1198208399L;
     else if (k > 1229148160L)
         k = 1229148160L;
-    if (mpam60_reached(k, dl)) {
-        hi = k;
-        lo = 1198208399L - 1; /* reached at hi; not reached at lo (or lo below the piece) */
+    guess = mpam60_of_key(k) + (dl - mpam60_dl1(k)) * dpdl;
+    k = mpam60_key(guess);
+    if (!(k >= 1198208399L))
+        k = 1198208399L;
+    else if (k > 1229148160L)
+        k = 1229148160L;
+    /* not reached at lo (or lo below the piece), reached at hi (the top of the piece reaches every dl of it) */
+    lo = k - 1198208399L > 16L ? k - 16L : 1198208399L - 1;
+    hi = 1229148160L - k > 16L ? k + 16L : 1229148160L;
+    if (lo >= 1198208399L && mpam60_reached(lo, dl)) {
+        if (mpam60_reached(1198208399L, dl))  /* the piece's first pressure (gap = 0: dl = 0 at p = 0) */
+            return mpam60_of_key(1198208399L);
+        hi = lo;
+        lo = 1198208399L - 1;
         for (n = 0, step = 1; n < 40 && hi > 1198208399L; ++n) {
-            int32_t c = step > hi - 1198208399L ? 1198208399L : hi - step;
+            c = step > hi - 1198208399L ? 1198208399L : hi - step;
             if (!mpam60_reached(c, dl)) {
                 lo = c;
                 break;
@@ -752,11 +833,11 @@ static mpam60_real mpam60_search(mpam60_real dl, mpam60_real guess)
             if (step < 1073741824L)
                 step += step;
         }
-    } else {
-        lo = k;
+    } else if (hi < 1229148160L && !mpam60_reached(hi, dl)) {
+        lo = hi;
         hi = 1229148160L;
         for (n = 0, step = 1; n < 40 && lo < 1229148160L; ++n) {
-            int32_t c = step >= 1229148160L - lo ? 1229148160L : lo + step;
+            c = step >= 1229148160L - lo ? 1229148160L : lo + step;
             if (c == 1229148160L || mpam60_reached(c, dl)) {
                 hi = c;
                 break;
@@ -803,18 +884,19 @@ int mpam60_inverse(mpam60_real dl, mpam60_real *p_i)
     }
     {
         mpam60_real p;
-        mpam60_real v;
+        mpam60_real v, dpdl = 0;
         const mpam60_real *arg[1];
-        mpam60_real *res[2];
+        mpam60_real *res[3];
         int iw[1];
-        mpam60_real w[7];
+        mpam60_real w[29];
         arg[0] = &dl;
         res[0] = &p;
         res[1] = &v;
-        mpam60_inv1(arg, res, iw, w, 0);  /* the explicit inverse: a first guess */
+        res[2] = &dpdl;
+        mpam60_inv1(arg, res, iw, w, 0);  /* the explicit inverse: a first guess and its slope */
         (void)v;
         (void)iw;
-        p = mpam60_search(dl, p);
+        p = mpam60_search(dl, p, dpdl);
         *p_i = p;
         return MPAM60_OK;
     }

@@ -13,9 +13,9 @@
  *   tier      surrogate (contact stage: dl 48 pieces x degree 2, beta 32 pieces x degree 2, dr 48
  *             pieces x degree 2, p_o 48 pieces x degree 2, ddl_dp 96 pieces x degree 2, dbeta_dp 64
  *             pieces x degree 2; coefficients in program memory on the AVR)
- *             auto chose surrogate: estimated 6,500 AVR cycles worst case (static cost model;
+ *             auto chose surrogate: estimated 7,500 AVR cycles worst case (static cost model;
  *             measured figures: docs/avr.md), max normalized error 4.9e-07 on the grid <= max_error
- *             2e-06; also met the budget: newton: estimated 13,000 AVR cycles, error 3.9e-07
+ *             2e-06; also met the budget: newton: estimated 12,900 AVR cycles, error 3.9e-07
  *   real      float
  *   error     normalized, max |y - y_ref| / max |y_ref| (MODEL.md section 9), a bound over every
  *             float in [p_min, p_max]: the largest over all 1,229,148,161 of them of the host build

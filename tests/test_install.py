@@ -36,6 +36,7 @@ gap = 0.01e-3
 alpha_deg = 33.0
 l0 = 45e-3
 [range]
+p_min = 20e3
 p_max = 500e3
 [outputs]
 fields = ["dl", "ddl_dp"]
@@ -107,6 +108,8 @@ def test_build_from_the_wheel_outside_the_checkout_without_avr_tools(installed):
     # the emitted pair compiles with the strict flags of the contract
     _run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Wdouble-promotion", "-Werror", "-c",
           c, "-o", work / "mine.o"], cwd=work, env=env)
-    # a shipped scene by name works from there too
-    _run([py, "-m", "mpam_codegen", "build", "--scene", "mpam60", "--out", "out2"], cwd=work, env=env)
+    # a shipped scene by name works from there too; with this session's build cache (the cache key is the
+    # package's file contents, the same in the wheel), so the every-float sweep of mpam60 runs once a session
+    env2 = {**env, "MPAM_CODEGEN_CACHE": os.environ.get("MPAM_CODEGEN_CACHE", str(Path.home() / ".cache" / "mpam_codegen"))}
+    _run([py, "-m", "mpam_codegen", "build", "--scene", "mpam60", "--out", "out2"], cwd=work, env=env2)
     assert (work / "out2" / "mpam60.c").read_bytes() == (ROOT / "generated" / "mpam60.c").read_bytes()

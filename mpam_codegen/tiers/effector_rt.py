@@ -38,7 +38,7 @@ from numpy.polynomial import chebyshev as cheb
 
 from mpam_codegen.physics import effector as ef
 from mpam_codegen.tiers import fixpoint as fx
-from mpam_codegen.tiers.surrogate import PiecewiseFit
+from mpam_codegen.tiers.surrogate import PiecewiseFit, fit_through_derivative
 
 #: fraction of max_error each fit (kinematics, arc) may use
 FIT_SHARE = 0.125
@@ -734,7 +734,9 @@ def build(eff: ef.EffectorScene, m: ef.EffectorModel, tiers, inverse_fits=None) 
     r = eff.range
     acts = []
     for k, (sc, mod, tier) in enumerate(zip(m.scenes, m.models, tiers)):
-        fit = [f for f in tier.s1_fits if f.field == "dl"][0]
+        # with the Jacobian, dl and ddl_dp from one table fitted through ddl_dp (one Horner gives both)
+        fit = fit_through_derivative(sc, mod) if eff.outputs.jacobian else None
+        fit = fit or [f for f in tier.s1_fits if f.field == "dl"][0]
         acts.append(actuator_rt(k, mod, fit, r.p_min, r.p_max, eff.outputs.jacobian))
     kin = kinematics_rt(m, kf, acts, eff.outputs.jacobian)
     if not eff.outputs.inverse:

@@ -235,6 +235,76 @@ def fit_scene(scene: Scene, model: Model, budget: float | None = None,
     return fits
 
 
+def fit_through_derivative(scene: Scene, model: Model, budget: float | None = None) -> PiecewiseFit | None:
+    """dl on the contact stage as K uniform pieces of degree n fitted through ddl_dp: each piece is the
+    integral of a Chebyshev fit of ddl_dp, pinned to dl at its midpoint, so that the piece's derivative
+    is the Jacobian's ddl_dp to the same budget.
+
+    The fixed-point end-effector (tiers/effector_rt.py) evaluates dl and ddl_dp from one table this way
+    (one Horner scheme gives both).  The actuator's own surrogate fits dl and ddl_dp as separate tables
+    whose pieces meet exactly at every knot (this module's doc): there the derivative of the dl table is
+    not a Jacobian to max_error.  The pieces here meet within the budget, not exactly; the end-effector
+    has no per-float monotonicity contract (docs/verify.md).  None without a contact stage.
+    """
+    a, b = interval(scene, model)
+    if not (model.has_contact and b > a):
+        return None
+    budget = (scene.target.max_error if budget is None else budget) * SAFETY
+    real_bytes = 4 if scene.target.real == "float" else 8
+    dense = np.linspace(a, b, 20001)
+    ref = model.forward(dense)
+
+    def pieces(K, n, values):
+        h = (b - a) / K
+        xs = np.cos(np.pi * (np.arange(n) + 0.5) / n)[::-1]
+        ps = np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)] + [a + (np.arange(K) + 0.5) * h])
+        r = values(ps)
+        dv = np.asarray(r["ddl_dp"][: K * n], float).reshape(K, n)
+        mids = np.asarray(r["dl"][K * n:], float)
+        out = []
+        for j in range(K):
+            cv = cheb.chebint(cheb.chebfit(xs, dv[j] * h / 2, n - 1))
+            cv[0] += mids[j] - cheb.chebval(0.0, cv)
+            out.append(cv)
+        return out
+
+    def error(cs, K):
+        h = (b - a) / K
+        y = (dense - a) / h
+        k = np.clip(y.astype(int), 0, K - 1)
+        u = 2 * (y - k) - 1
+        val, der = np.empty_like(dense), np.empty_like(dense)
+        for j in range(K):
+            sel = k == j
+            val[sel] = cheb.chebval(u[sel], cs[j])
+            der[sel] = cheb.chebval(u[sel], cheb.chebder(cs[j])) * 2 / h
+        return max(reference.normalized_error(val, ref["dl"]), reference.normalized_error(der, ref["ddl_dp"]))
+
+    best = None
+    for n in N_CHOICES:
+        for K in K_CHOICES:
+            if K * (n + 1) * real_bytes > MAX_TABLE_BYTES:
+                break
+            if best is not None and _cost(K, n, True) >= best[0]:
+                continue
+            if error(pieces(K, n, model.forward), K) <= budget:
+                best = (_cost(K, n, True), K, n)
+                break
+    if best is None:
+        raise ValueError(
+            f"{scene.source}: [target] max_error = {scene.target.max_error:g} is out of reach for the fixed-point "
+            f"end-effector's dl + ddl_dp: no K <= {K_CHOICES[-1]} pieces of degree n <= {N_CHOICES[-1]}")
+    _, K, n = best
+    cs = pieces(K, n, lambda ps: reference.forward(model.act, ps))
+    mono = []
+    for cv in cs:
+        # Chebyshev in t in [-1, 1] -> monomials in x = (t + 1) / 2 in [0, 1)
+        pm = np.polynomial.Polynomial(cheb.cheb2poly(cv))(np.polynomial.Polynomial([-1.0, 2.0])).coef
+        pm = np.concatenate([pm, np.zeros(n + 1 - len(pm))])
+        mono.append(tuple(float(x) for x in pm))
+    return PiecewiseFit("dl", "ddl_dp", K, n, a, b, tuple(mono))
+
+
 class SurrogateTier(Tier):
     """The ``surrogate`` tier's data: stage 0 and the inverse as CasADi functions, stage 1 as ``s1_fits``."""
 
@@ -253,6 +323,16 @@ def surrogate_tier(scene: Scene, model: Model, start: dict | None = None) -> Tie
 
 
 # ============================================================================ inverse surrogate
+def _cheb_pieces(K: int, n: int, a: float, b: float, fld: str, values) -> list[np.ndarray]:
+    """Chebyshev coefficients (in u in [-1, 1]) per piece, each interpolating ``values`` at the
+    piece's n + 1 Chebyshev points (the end-effector's inverse surrogate p(dl), tiers/effector_rt.py:
+    its pieces need not meet exactly; the effector's round trip is what the build measures)."""
+    h = (b - a) / K
+    xs = np.cos(np.pi * (np.arange(n + 1) + 0.5) / (n + 1))[::-1]
+    f = values(np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)]))[fld].reshape(K, n + 1)
+    return [cheb.chebfit(xs, f[j], n) for j in range(K)]
+
+
 def _inv_cost(K: int, n: int) -> float:
     return n * (COST["mul"] + COST["add"]) + (n + 1) * COST["lpm"]
 
@@ -289,7 +369,7 @@ def fit_inverse(scene: Scene, model: Model, budget: float | None = None) -> Piec
                 break
             if best is not None and _inv_cost(K, n) >= best[0]:
                 continue
-            cs = _fit_pieces(K, n, lo, hi, "p", None, p_of)
+            cs = _cheb_pieces(K, n, lo, hi, "p", p_of)
             h = (hi - lo) / K
             y = (dense - lo) / h
             k = np.clip(y.astype(int), 0, K - 1)
