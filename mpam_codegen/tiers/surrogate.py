@@ -253,6 +253,16 @@ def surrogate_tier(scene: Scene, model: Model, start: dict | None = None) -> Tie
 
 
 # ============================================================================ inverse surrogate
+def _cheb_pieces(K: int, n: int, a: float, b: float, fld: str, values) -> list[np.ndarray]:
+    """Chebyshev coefficients (in u in [-1, 1]) per piece, each interpolating ``values`` at the
+    piece's n + 1 Chebyshev points (the inverse surrogate: its pieces need not meet exactly, the
+    C clamps dl into the branch and the round trip is checked over every float)."""
+    h = (b - a) / K
+    xs = np.cos(np.pi * (np.arange(n + 1) + 0.5) / (n + 1))[::-1]
+    f = values(np.concatenate([a + (j + (xs + 1) / 2) * h for j in range(K)]))[fld].reshape(K, n + 1)
+    return [cheb.chebfit(xs, f[j], n) for j in range(K)]
+
+
 def _inv_cost(K: int, n: int) -> float:
     return n * (COST["mul"] + COST["add"]) + (n + 1) * COST["lpm"]
 
@@ -289,7 +299,7 @@ def fit_inverse(scene: Scene, model: Model, budget: float | None = None) -> Piec
                 break
             if best is not None and _inv_cost(K, n) >= best[0]:
                 continue
-            cs = _fit_pieces(K, n, lo, hi, "p", None, p_of)
+            cs = _cheb_pieces(K, n, lo, hi, "p", p_of)
             h = (hi - lo) / K
             y = (dense - lo) / h
             k = np.clip(y.astype(int), 0, K - 1)
