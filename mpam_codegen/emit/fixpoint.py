@@ -46,10 +46,15 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
         x = f"{U}SHL({r}, {8 * q})" if q else r
         return f"{P}shl{b}({x})" if b else x
 
+    fold = _folds(prog)
+
+    def use(x: Node, s: int) -> str:
+        return shifted(ref(x), s - fold.get(_base(x).id, 0))
+
     def operand(x: Node, s: int, e_at: int) -> str:
         if x.kind == "const":
             return _int(round(x.value / 2.0 ** e_at))
-        return shifted(ref(x), s)
+        return use(x, s)
 
     # each output is written as soon as its value exists: fewer int32 values stay live (the
     # AVR then spills fewer of them to the stack)
@@ -71,7 +76,7 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
             if o.kind == "float":
                 lines.append(f"{indent}{lhs} = {P}to_float({r}, {node.e});")
             else:
-                lines.append(f"{indent}{lhs} = {shifted(r, o.e - node.e)};")
+                lines.append(f"{indent}{lhs} = {use(node, o.e - node.e)};")
 
     by_ref = set()  # nodes read by reference (consts in sums are literals instead)
     for n in prog.live():
@@ -101,17 +106,18 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
         elif n.kind == "neg":
             code = f"-{ref(n.args[0])}"
         elif n.kind == "shr":
-            code = shifted(ref(n.args[0]), n.k)
+            code = use(n.args[0], n.k)
         elif n.kind == "add":
             a, b = (operand(x, s, n.e) for x, s in zip(n.args, n.shift))
             code = f"{U}ADD({a}, {b})"
         elif n.kind in ("mul", "mul16", "mul24"):
+            k = n.k - fold.get(n.id, 0)
             if n.kind == "mul":
-                fn = f"{P}mul{n.k}{_signs(n)}"
+                fn = f"{P}mul{k}{_signs(n)}"
             elif n.kind == "mul24":
-                fn = f"{P}mul24_{n.k}{_signs(n)}"
+                fn = f"{P}mul24_{k}{_signs(n)}"
             else:
-                fn = f"{P}mul16" + (f"_{n.k}" if n.k else "")
+                fn = f"{P}mul16" + (f"_{k}" if k else "")
             a = ref(n.args[0])
             b = ref(n.args[1]) if isinstance(n.args[1], Node) else _int(n.raw_const)
             code = f"{fn}({a}, {b})"
@@ -131,6 +137,46 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
     return lines
 
 
+def _base(x: Node) -> Node:
+    while x.kind == "scale":
+        x = x.args[0]
+    return x
+
+
+def _folds(prog: Program) -> dict[int, int]:
+    """Node id -> the bits f of a product's post shift k folded into its uses.
+
+    When every use of a product shifts it right anyway, the product shifts left by k - f only and
+    each use right by s - f, f = min(k, s over the uses).  Each use sees the same integer
+    (floor(floor(x / 2^a) / 2^b) = floor(x / 2^(a + b)); the helpers' dropped low products do not
+    depend on k), so the Python evaluation is unchanged; on the AVR 9 cycles per folded bit.
+    """
+    uses: dict[int, list[int]] = {}
+    for n in prog.live():
+        if n.kind == "scale":
+            continue
+        if n.kind == "add":
+            for x, s_ in zip(n.args, n.shift):
+                if isinstance(x, Node) and x.kind != "const":
+                    uses.setdefault(_base(x).id, []).append(s_)
+        elif n.kind == "shr":
+            uses.setdefault(_base(n.args[0]).id, []).append(n.k)
+        else:
+            for x in n.args:
+                if isinstance(x, Node):
+                    uses.setdefault(_base(x).id, []).append(0)
+    for o in prog.outputs:
+        if o.node.kind != "zero":
+            uses.setdefault(_base(o.node).id, []).append(0 if o.kind == "float" else o.e - o.node.e)
+    fold: dict[int, int] = {}
+    for n in prog.live():
+        if n.kind in ("mul", "mul16", "mul24") and n.k > 0 and uses.get(n.id):
+            f = min(n.k, min(uses[n.id]))
+            if f > 0:
+                fold[n.id] = f
+    return fold
+
+
 def _signs(n: Node) -> str:
     """"s" for an operand that may be negative (its sign is corrected), "u" for one known >= 0 (its
     interval starts clearly above 0: a value at 0 may round to -1)."""
@@ -145,12 +191,13 @@ def variants(progs) -> tuple[list, list, list[int]]:
     the programs use (the template emits those)."""
     ks, ks24, ks16 = set(), set(), set()
     for prog in progs:
+        fold = _folds(prog)
         for n in prog.live():
             if n.kind in ("mul", "mul24"):
                 sg = _signs(n)
-                (ks if n.kind == "mul" else ks24).add((n.k, sg[0] == "s", sg[1] == "s"))
+                (ks if n.kind == "mul" else ks24).add((n.k - fold.get(n.id, 0), sg[0] == "s", sg[1] == "s"))
             elif n.kind == "mul16":
-                ks16.add(n.k)
+                ks16.add(n.k - fold.get(n.id, 0))
     return sorted(ks), sorted(ks24), sorted(ks16)
 
 
