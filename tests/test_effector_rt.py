@@ -7,9 +7,7 @@
   against the Python reference nearest point (physics/effector.py, multi-start Newton in double).
 * an effector scene the project has never seen (UNSEEN below: other geometry, material, phases,
   range), built by the pipeline in a temporary folder: its accuracy against the mpmath reference
-  within the scene's max_error, and the same cycle measurements.  What it does not meet is marked
-  ``xfail(strict=True)`` with the figures measured (docs/effector.md): such a test fails as soon as
-  the code changes the outcome either way.
+  within the scene's max_error, and the same cycle measurements and nearest-point check as eff3's.
 
 simavr's cycle counts are exact and repeatable, so the assertions are on the maxima themselves.
 A missing AVR toolchain fails the tests.
@@ -170,15 +168,17 @@ def test_unseen_scene_cycle_targets(unseen_avr):
     _assert_targets(unseen_avr, skip=("inverse_unreachable",))
 
 
-@pytest.mark.xfail(strict=True, reason="measured 41,204 cycles on this scene's unreachable targets (the limit "
-                                       "is 40,000); docs/effector.md, 'In real time'")
 def test_unseen_scene_unreachable_cycles(unseen_avr):
+    """The unreachable targets within 40,000 cycles too (41,204 before the folded shifts and the secant step,
+    a strict xfail then; docs/effector.md, 'In real time')."""
+    assert unseen_avr["n_unreachable"] >= 400
     assert unseen_avr["inverse_unreachable"]["max"] <= T["inverse_unreachable"]
 
 
 def test_unseen_scene_unreachable_points(unseen):
     """Status right for every target; the C's point no farther than the clamped arc it starts from (a
-    descent), and for most targets the nearest: within 1e-5 D of the reference for at least 95 %."""
+    descent), and the nearest: within 1e-5 D of the reference for every target (96.4 % before issue 16's
+    remainder was met, up to 3.7e-3 D)."""
     eff, m = unseen["eff"], unseen["model"]
     exe = ev.build_host(eff.name, unseen["gen"], unseen["dir"] / "host2")
     U = ev.unreachable_targets(m)
@@ -197,4 +197,4 @@ def test_unseen_scene_unreachable_points(unseen):
     print(f"\nunseen scene unreachable: {sel.sum()} targets, excess over the reference: max {excess.max():.2e} D, "
           f"{np.mean(excess <= 1e-5):.1%} within 1e-5 D")
     assert np.all(np.linalg.norm(got - Uc[sel], axis=1)[ok] <= start[ok] * (1 + 1e-6) + 1e-9)
-    assert np.mean(excess <= 1e-5) >= 0.95
+    assert excess.max() <= 1e-5

@@ -506,7 +506,8 @@ def kinematics_rt(m: ef.EffectorModel, kf: KinFits, acts: list[ActuatorRt], jaco
 
 # ============================================================================ inverse programs
 #: trial evaluations the unreachable path may spend (docs/effector.md: from the clamped arc, with the parabola
-#: line search, 3 converge to within 3e-6 D of the nearest point on every target tried on eff3)
+#: line search and the secant step, 3 converge to within 1e-5 D of the nearest point on every target tried on
+#: eff3 and on the unseen scene effu of tests/test_effector_rt.py)
 NEWTON_EVALS = 3
 #: the Hessian is evaluated at the first steps only (while fewer evaluations than this were spent); the
 #: later steps reuse it
