@@ -143,14 +143,21 @@ def reference_scene(scene: Scene) -> Scene:
     return sc.changed(name=f"{scene.name}_dref")
 
 
-def build_reference(scene: Scene, model: Model, work: Path, log=print) -> tuple[Path, dict, int]:
-    """Emit the reference build into ``work/ref``, check it against mpmath on the scene's grid.
+def reference_emission(scene: Scene, model: Model):
+    """The reference build's emitted pair (in memory): a double ``newton`` build of the same actuator."""
+    rs = reference_scene(scene)
+    return emit_scene(rs, model, make_tier(rs, model))
+
+
+def build_reference(scene: Scene, model: Model, work: Path, log=print, em=None) -> tuple[Path, dict, int]:
+    """Emit the reference build (``em``, default :func:`reference_emission`) into ``work/ref``, check it
+    against mpmath on the scene's grid.
 
     Returns (its folder, its normalized error per field, grid size); raises RuntimeError if a
     field is above :data:`REF_TOL`.
     """
     rs = reference_scene(scene)
-    em = emit_scene(rs, model, make_tier(rs, model))
+    em = em if em is not None else reference_emission(scene, model)
     gen = work / "ref"
     write(em, gen)
     exe = host.build_harness(rs.name, gen, work / "ref_build")
@@ -187,21 +194,19 @@ def _compiler() -> str:
         return "missing"
 
 
-def _cache_key(scene: Scene, gen_dir: Path, stride: int, rt_budget: float) -> str:
+def _cache_key(scene: Scene, gen_dir: Path, stride: int, rt_budget: float, ref_em) -> str:
+    """What a sweep's result depends on: the swept pair and the reference build's pair (their C, comments
+    stripped: the same code sweeps the same), the harness, this module, the flags and the compiler.
+    Not the package's other sources: an edit that leaves both pairs' C alone keeps the result."""
     h = hashlib.sha256()
     name = scene.name
     for suffix in (".h", ".c"):
         h.update(_strip_comments((Path(gen_dir) / f"{name}{suffix}").read_text()).encode())
+    h.update(_strip_comments(ref_em.header).encode())
+    h.update(_strip_comments(ref_em.source).encode())
     h.update((host.TARGET.folder / "sweep.c").read_bytes())
     h.update(repr(sorted(reference_scene(scene).to_dict().items())).encode())
     h.update(Path(__file__).read_bytes())
-    # the reference build's code comes from the package's emitter and tiers: their sources
-    pkg = Path(__file__).resolve().parents[1]
-    for sub in ("emit", "tiers", "physics"):
-        for p in sorted((pkg / sub).rglob("*")):
-            if p.is_file() and p.suffix in (".py", ".in", ".j2", ".c", ".h"):
-                h.update(p.name.encode())
-                h.update(p.read_bytes())
     h.update(f"{SWEEP_VERSION}|{stride}|{rt_budget!r}|{' '.join(host.TARGET.flags())}|{_compiler()}".encode())
     return h.hexdigest()[:32]
 
@@ -321,7 +326,8 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
     dl_scale = float(np.max(np.abs(model.forward(np.array(ends, float))["dl"])))
     rt_abs = budget * dl_scale
     cache = _cache_dir() if use_cache else None
-    ck = _cache_key(scene, gen_dir, (stride * 1_000_003 + stride0) * 1_000_003 + stride_i, rt_abs)
+    ref_em = reference_emission(scene, model)
+    ck = _cache_key(scene, gen_dir, (stride * 1_000_003 + stride0) * 1_000_003 + stride_i, rt_abs, ref_em)
     if cache is not None and (cache / f"{ck}.json").is_file():
         res = SweepResult.from_json((cache / f"{ck}.json").read_text())
         res.cached = True
@@ -330,7 +336,7 @@ def sweep(scene: Scene, model: Model, gen_dir: Path, work: Path, *, stride: int 
         return res
     t0 = time.monotonic()
     workers = workers or os.cpu_count() or 1
-    ref_dir, ref_errs, ref_n = build_reference(scene, model, work, log)
+    ref_dir, ref_errs, ref_n = build_reference(scene, model, work, log, em=ref_em)
     rs = reference_scene(scene)
     exe = host.build_sweep(name, gen_dir, rs.name, ref_dir, work / "sweep")
     p_lo = float(np.float32(_macro(header, f"{NAME}_P_MIN")))
