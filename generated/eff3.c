@@ -225,6 +225,37 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul0uu(int32_t a, i
     return (int32_t)r;
 }
 
+static inline __attribute__((always_inline)) int32_t eff3_fx_mul0su(int32_t a, int32_t b)
+{
+    uint32_t r;
+    uint8_t z, t, x1, x2;
+    __asm__(
+        "clr %[z]\n\t" "clr %[t]\n\t" "clr %[x1]\n\t" "clr %[x2]\n\t"
+        /* bytes 4..7: a2 b2 and a3 b3 moved in, then i + j = 5 and 4 added */
+        "mul %C[a], %C[b]\n\t" "movw %A[r], r0\n\t"
+        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
+        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        /* bytes 3..5 apart: the high bytes of i + j = 2, then i + j = 3 */
+        "mul %A[a], %C[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
+        "mul %B[a], %B[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
+        "mul %C[a], %A[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
+        "mul %A[a], %D[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
+        "mul %B[a], %C[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
+        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
+        "mul %D[a], %A[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
+        "add %A[r], %[x1]\n\t" "adc %B[r], %[x2]\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "clr r1\n\t"
+        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
+        : [a] "r"(a), [b] "r"(b)
+        : "r0");
+    if (a < 0)
+        r -= (uint32_t)b;
+    return (int32_t)r;
+}
+
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul0ss(int32_t a, int32_t b)
 {
     uint32_t r;
@@ -388,41 +419,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul2su(int32_t a, i
     return (int32_t)r;
 }
 
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul2ss(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t, x1, x2;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t" "clr %[x1]\n\t" "clr %[x2]\n\t"
-        /* bytes 4..7: a2 b2 and a3 b3 moved in, then i + j = 5 and 4 added */
-        "mul %C[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        /* bytes 3..5 apart: the high bytes of i + j = 2, then i + j = 3 */
-        "mul %A[a], %C[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %B[a], %B[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %C[a], %A[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %A[a], %D[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %B[a], %C[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %D[a], %A[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "add %A[r], %[x1]\n\t" "adc %B[r], %[x2]\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl2(b);
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl2(a);
-    return (int32_t)r;
-}
-
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul3uu(int32_t a, int32_t b)
 {
     uint32_t r;
@@ -489,42 +485,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul3su(int32_t a, i
     return (int32_t)r;
 }
 
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul3ss(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t, x1, x2;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t" "clr %[x1]\n\t" "clr %[x2]\n\t"
-        /* bytes 4..7: a2 b2 and a3 b3 moved in, then i + j = 5 and 4 added */
-        "mul %C[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        /* bytes 3..5 apart: the high bytes of i + j = 2, then i + j = 3 */
-        "mul %A[a], %C[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %B[a], %B[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %C[a], %A[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %A[a], %D[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %B[a], %C[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %D[a], %A[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "add %A[r], %[x1]\n\t" "adc %B[r], %[x2]\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl3(b);
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl3(a);
-    return (int32_t)r;
-}
-
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul4su(int32_t a, int32_t b)
 {
     uint32_t r;
@@ -557,43 +517,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul4su(int32_t a, i
         : "r0");
     if (a < 0)
         r -= (uint32_t)eff3_fx_shl4(b);
-    return (int32_t)r;
-}
-
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul4ss(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t, x1, x2;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t" "clr %[x1]\n\t" "clr %[x2]\n\t"
-        /* bytes 4..7: a2 b2 and a3 b3 moved in, then i + j = 5 and 4 added */
-        "mul %C[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        /* bytes 3..5 apart: the high bytes of i + j = 2, then i + j = 3 */
-        "mul %A[a], %C[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %B[a], %B[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %C[a], %A[b]\n\t" "add %[t], r1\n\t" "adc %[x1], %[z]\n\t"
-        "mul %A[a], %D[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %B[a], %C[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "mul %D[a], %A[b]\n\t" "add %[t], r0\n\t" "adc %[x1], r1\n\t" "adc %[x2], %[z]\n\t"
-        "add %A[r], %[x1]\n\t" "adc %B[r], %[x2]\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl4(b);
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl4(a);
     return (int32_t)r;
 }
 
@@ -672,6 +595,81 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul7su(int32_t a, i
 }
 
 /* 24 bits: bytes 1..3 of each operand (8 MULs), the same exponent rule */
+static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_0uu(int32_t a, int32_t b)
+{
+    uint32_t r;
+    uint8_t z, t;
+    __asm__(
+        "clr %[z]\n\t" "clr %[t]\n\t"
+        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
+        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
+        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
+        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
+        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
+        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "clr r1\n\t"
+        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
+        : [a] "r"(a), [b] "r"(b)
+        : "r0");
+    return (int32_t)r;
+}
+
+static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_0su(int32_t a, int32_t b)
+{
+    uint32_t r;
+    uint8_t z, t;
+    __asm__(
+        "clr %[z]\n\t" "clr %[t]\n\t"
+        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
+        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
+        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
+        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
+        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
+        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "clr r1\n\t"
+        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
+        : [a] "r"(a), [b] "r"(b)
+        : "r0");
+    if (a < 0)
+        r -= (uint32_t)b & 0xffffff00u;
+    return (int32_t)r;
+}
+
+static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_0ss(int32_t a, int32_t b)
+{
+    uint32_t r;
+    uint8_t z, t;
+    __asm__(
+        "clr %[z]\n\t" "clr %[t]\n\t"
+        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
+        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
+        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
+        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
+        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
+        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "clr r1\n\t"
+        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
+        : [a] "r"(a), [b] "r"(b)
+        : "r0");
+    if (a < 0)
+        r -= (uint32_t)b & 0xffffff00u;
+    if (b < 0)
+        r -= (uint32_t)a & 0xffffff00u;
+    return (int32_t)r;
+}
+
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_1uu(int32_t a, int32_t b)
 {
     uint32_t r;
@@ -719,6 +717,34 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_1su(int32_t a
         : "r0");
     if (a < 0)
         r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)b & 0xffffff00u));
+    return (int32_t)r;
+}
+
+static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_1ss(int32_t a, int32_t b)
+{
+    uint32_t r;
+    uint8_t z, t;
+    __asm__(
+        "clr %[z]\n\t" "clr %[t]\n\t"
+        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
+        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
+        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
+        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
+        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
+        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
+        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
+        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
+        "clr r1\n\t"
+        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
+        : [a] "r"(a), [b] "r"(b)
+        : "r0");
+    if (a < 0)
+        r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)b & 0xffffff00u));
+    if (b < 0)
+        r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)a & 0xffffff00u));
     return (int32_t)r;
 }
 
@@ -912,96 +938,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_3su(int32_t a
     return (int32_t)r;
 }
 
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_3ss(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t"
-        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl3((int32_t)((uint32_t)b & 0xffffff00u));
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl3((int32_t)((uint32_t)a & 0xffffff00u));
-    return (int32_t)r;
-}
-
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_4su(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t"
-        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl4((int32_t)((uint32_t)b & 0xffffff00u));
-    return (int32_t)r;
-}
-
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_4ss(int32_t a, int32_t b)
-{
-    uint32_t r;
-    uint8_t z, t;
-    __asm__(
-        "clr %[z]\n\t" "clr %[t]\n\t"
-        /* A, B = bytes 1..3 of a, b; the result is bytes 2..5 of A B, t its byte 1 */
-        "mul %D[a], %D[b]\n\t" "movw %C[r], r0\n\t"
-        "mul %B[a], %C[b]\n\t" "movw %A[r], r0\n\t"
-        "mov %[t], %A[r]\n\t" "mov %A[r], %B[r]\n\t" "clr %B[r]\n\t"
-        "mul %C[a], %B[b]\n\t" "add %[t], r0\n\t" "adc %A[r], r1\n\t" "adc %B[r], %[z]\n\t"
-        "mul %B[a], %D[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %C[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %B[b]\n\t" "add %A[r], r0\n\t" "adc %B[r], r1\n\t" "adc %C[r], %[z]\n\t" "adc %D[r], %[z]\n\t"
-        "mul %C[a], %D[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "mul %D[a], %C[b]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t" "adc %D[r], %[z]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %[t]\n\t" "rol %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
-        : [a] "r"(a), [b] "r"(b)
-        : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl4((int32_t)((uint32_t)b & 0xffffff00u));
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl4((int32_t)((uint32_t)a & 0xffffff00u));
-    return (int32_t)r;
-}
-
 /* (a >> 16) (b >> 16), shifted left by k (avr-gcc makes a 32-bit multiplication of the C) */
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul16(int32_t a, int32_t b)
 {
@@ -1085,29 +1021,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_3(int32_t a, 
     return r;
 }
 
-static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_4(int32_t a, int32_t b)
-{
-    int32_t r;
-    int16_t x = (int16_t)(a >> 16), y = (int16_t)(b >> 16);
-    uint8_t z = 0;
-    __asm__(
-        "muls %B[x], %B[y]\n\t" "movw %C[r], r0\n\t"
-        "mul %A[x], %A[y]\n\t" "movw %A[r], r0\n\t"
-        "mulsu %B[x], %A[y]\n\t" "sbc %D[r], %[z]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t"
-        "adc %D[r], %[z]\n\t"
-        "mulsu %B[y], %A[x]\n\t" "sbc %D[r], %[z]\n\t" "add %B[r], r0\n\t" "adc %C[r], r1\n\t"
-        "adc %D[r], %[z]\n\t"
-        "lsl %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "lsl %A[r]\n\t" "rol %B[r]\n\t" "rol %C[r]\n\t" "rol %D[r]\n\t"
-        "clr r1\n\t"
-        : [r] "=&r"(r)
-        : [x] "a"(x), [y] "a"(y), [z] "r"(z)
-        : "r0");
-    return r;
-}
-
 #else
 static int64_t eff3_fx_prod(int32_t a, int32_t b)
 {
@@ -1119,6 +1032,10 @@ static int64_t eff3_fx_prod(int32_t a, int32_t b)
     return (int64_t)a * b - (int64_t)d;
 }
 static int32_t eff3_fx_mul0uu(int32_t a, int32_t b)
+{
+    return (int32_t)(eff3_fx_prod(a, b) >> 32);  /* arithmetic shift */
+}
+static int32_t eff3_fx_mul0su(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod(a, b) >> 32);  /* arithmetic shift */
 }
@@ -1142,10 +1059,6 @@ static int32_t eff3_fx_mul2su(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod(a, b) >> 30);  /* arithmetic shift */
 }
-static int32_t eff3_fx_mul2ss(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod(a, b) >> 30);  /* arithmetic shift */
-}
 static int32_t eff3_fx_mul3uu(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod(a, b) >> 29);  /* arithmetic shift */
@@ -1154,15 +1067,7 @@ static int32_t eff3_fx_mul3su(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod(a, b) >> 29);  /* arithmetic shift */
 }
-static int32_t eff3_fx_mul3ss(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod(a, b) >> 29);  /* arithmetic shift */
-}
 static int32_t eff3_fx_mul4su(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod(a, b) >> 28);  /* arithmetic shift */
-}
-static int32_t eff3_fx_mul4ss(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod(a, b) >> 28);  /* arithmetic shift */
 }
@@ -1181,11 +1086,27 @@ static int64_t eff3_fx_prod24(int32_t a, int32_t b)
     uint32_t d = (ua & 0xffu) * (ub & 0xffu);  /* the one byte product left out */
     return (int64_t)A * B - (int64_t)d;
 }
+static int32_t eff3_fx_mul24_0uu(int32_t a, int32_t b)
+{
+    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+}
+static int32_t eff3_fx_mul24_0su(int32_t a, int32_t b)
+{
+    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+}
+static int32_t eff3_fx_mul24_0ss(int32_t a, int32_t b)
+{
+    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+}
 static int32_t eff3_fx_mul24_1uu(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
 }
 static int32_t eff3_fx_mul24_1su(int32_t a, int32_t b)
+{
+    return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
+}
+static int32_t eff3_fx_mul24_1ss(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
 }
@@ -1217,18 +1138,6 @@ static int32_t eff3_fx_mul24_3su(int32_t a, int32_t b)
 {
     return (int32_t)(eff3_fx_prod24(a, b) >> 13);  /* arithmetic shift */
 }
-static int32_t eff3_fx_mul24_3ss(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod24(a, b) >> 13);  /* arithmetic shift */
-}
-static int32_t eff3_fx_mul24_4su(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod24(a, b) >> 12);  /* arithmetic shift */
-}
-static int32_t eff3_fx_mul24_4ss(int32_t a, int32_t b)
-{
-    return (int32_t)(eff3_fx_prod24(a, b) >> 12);  /* arithmetic shift */
-}
 static int32_t eff3_fx_mul16(int32_t a, int32_t b)
 {
     return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 0);
@@ -1244,10 +1153,6 @@ static int32_t eff3_fx_mul16_2(int32_t a, int32_t b)
 static int32_t eff3_fx_mul16_3(int32_t a, int32_t b)
 {
     return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 3);
-}
-static int32_t eff3_fx_mul16_4(int32_t a, int32_t b)
-{
-    return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 4);
 }
 #endif
 
@@ -1401,23 +1306,23 @@ static int eff3_m0_fwd(eff3_real p, int32_t *dl, int32_t *ddl)
             int32_t v3 = c1;
             int32_t v4 = c2;
             int32_t v5 = c3;
-            int32_t v6 = eff3_fx_mul1ss(v1, v5);
-            int32_t v7 = EFF3_FX_ADD(eff3_fx_asr6(v6), v4);
-            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr6(v6), v7);
-            int32_t v9 = eff3_fx_mul1ss(v1, v7);
-            int32_t v10 = EFF3_FX_ADD(eff3_fx_asr7(v9), v3);
-            int32_t v11 = eff3_fx_mul1ss(v1, v8);
-            int32_t v12 = EFF3_FX_ADD(eff3_fx_asr7(v11), v10);
-            int32_t v13 = eff3_fx_mul1ss(v1, v10);
-            int32_t v14 = EFF3_FX_ADD(eff3_fx_asr6(v13), v2);
+            int32_t v6 = eff3_fx_mul0ss(v1, v5);
+            int32_t v7 = EFF3_FX_ADD(eff3_fx_asr5(v6), v4);
+            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr5(v6), v7);
+            int32_t v9 = eff3_fx_mul0ss(v1, v7);
+            int32_t v10 = EFF3_FX_ADD(eff3_fx_asr6(v9), v3);
+            int32_t v11 = eff3_fx_mul0ss(v1, v8);
+            int32_t v12 = EFF3_FX_ADD(eff3_fx_asr6(v11), v10);
+            int32_t v13 = eff3_fx_mul0ss(v1, v10);
+            int32_t v14 = EFF3_FX_ADD(eff3_fx_asr5(v13), v2);
             *dl = v14;
             int32_t v15 = eff3_fx_mul2su(v12, 1521925577L);
             *ddl = v15;
         }
     } else {
         int32_t v1 = pr;
-        int32_t v2 = eff3_fx_mul5su(v1, 1649055231L);
-        *dl = (v2 >> 16);
+        int32_t v2 = eff3_fx_mul0su(v1, 1649055231L);
+        *dl = eff3_fx_asr3((v2 >> 8));
         int32_t v4 = 824527615L;
         *ddl = eff3_fx_asr4((v4 >> 8));
     }
@@ -1524,10 +1429,10 @@ static eff3_real eff3_m0_inv(int32_t dl)
             int32_t v2 = c0;
             int32_t v3 = c1;
             int32_t v4 = c2;
-            int32_t v5 = eff3_fx_mul1ss(v1, v4);
-            int32_t v6 = EFF3_FX_ADD(eff3_fx_asr5(v5), v3);
-            int32_t v7 = eff3_fx_mul1ss(v1, v6);
-            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr5(v7), v2);
+            int32_t v5 = eff3_fx_mul0ss(v1, v4);
+            int32_t v6 = EFF3_FX_ADD(eff3_fx_asr4(v5), v3);
+            int32_t v7 = eff3_fx_mul0ss(v1, v6);
+            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr4(v7), v2);
             p = eff3_fx_asr7(v8);
         }
         if (p < 481709L)
@@ -1559,8 +1464,8 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     int32_t v9 = eff3_fx_asr2(v5);
     int32_t v11 = EFF3_FX_ADD(v7, v8);
     int32_t v12 = EFF3_FX_ADD(v11, v9);
-    int32_t v13 = eff3_fx_mul2su(v12, 1431655765L);
-    int32_t v15 = EFF3_FX_ADD(eff3_fx_asr2(v13), 773094113L);
+    int32_t v13 = eff3_fx_mul0su(v12, 1431655765L);
+    int32_t v15 = EFF3_FX_ADD(v13, 773094113L);
     int32_t v17 = -v7;
     int32_t v19 = EFF3_FX_ADD(eff3_fx_shl1(v17), v8);
     int32_t v20 = EFF3_FX_ADD(v19, v9);
@@ -1568,24 +1473,24 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     int32_t v23 = -v8;
     int32_t v24 = EFF3_FX_ADD(v23, v9);
     int32_t v25 = eff3_fx_mul4su(v24, 1291510690L);
-    int32_t v27 = eff3_fx_mul2ss(v21, v21);
-    int32_t v29 = eff3_fx_mul3ss(v25, v25);
-    int32_t v31 = EFF3_FX_ADD(eff3_fx_asr1(v27), eff3_fx_asr2(v29));
+    int32_t v27 = eff3_fx_mul1ss(v21, v21);
+    int32_t v29 = eff3_fx_mul1ss(v25, v25);
+    int32_t v31 = EFF3_FX_ADD(v27, v29);
     int32_t v33 = eff3_fx_mul2su(v31, 1720285995L);
     int32_t v35 = -v33;
     int32_t v38 = EFF3_FX_ADD(eff3_fx_asr6(v35), 763470873L);
-    int32_t v39 = eff3_fx_mul4su(v31, v38);
-    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr6(v39), (-715827563L));
-    int32_t v42 = eff3_fx_mul4ss(v31, v41);
-    int32_t v44 = EFF3_FX_ADD(eff3_fx_asr5(v42), 536870912L);
-    int32_t v46 = eff3_fx_mul3su(v31, 1528638670L);
-    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr7(v46), (-872527905L));
-    int32_t v50 = eff3_fx_mul3ss(v31, v49);
-    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr6(v50), 572661943L);
-    int32_t v53 = eff3_fx_mul4su(v31, v52);
-    int32_t v55 = EFF3_FX_ADD(eff3_fx_asr5(v53), (-715827881L));
-    int32_t v56 = eff3_fx_mul4ss(v31, v55);
-    int32_t v58 = EFF3_FX_ADD(eff3_fx_asr4(v56), 536870912L);
+    int32_t v39 = eff3_fx_mul0su(v31, v38);
+    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr2(v39), (-715827563L));
+    int32_t v42 = eff3_fx_mul0ss(v31, v41);
+    int32_t v44 = EFF3_FX_ADD(eff3_fx_asr1(v42), 536870912L);
+    int32_t v46 = eff3_fx_mul0su(v31, 1528638670L);
+    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr4(v46), (-872527905L));
+    int32_t v50 = eff3_fx_mul0ss(v31, v49);
+    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr3(v50), 572661943L);
+    int32_t v53 = eff3_fx_mul0su(v31, v52);
+    int32_t v55 = EFF3_FX_ADD(eff3_fx_asr1(v53), (-715827881L));
+    int32_t v56 = eff3_fx_mul0ss(v31, v55);
+    int32_t v58 = EFF3_FX_ADD(v56, 536870912L);
     int32_t v59 = eff3_fx_mul3uu(v15, v44);
     int32_t v60 = eff3_fx_mul2su(v21, v59);
     out->x = eff3_fx_to_float(v60, -35);
@@ -1596,29 +1501,29 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     int32_t v66 = eff3_fx_mul24_3su(v31, 1290214400L);
     int32_t v68 = -v66;
     int32_t v71 = EFF3_FX_ADD(eff3_fx_asr6(v68), 763470873L);
-    int32_t v72 = eff3_fx_mul24_4su(v31, v71);
-    int32_t v73 = EFF3_FX_ADD(eff3_fx_asr5(v72), (-715827563L));
-    int32_t v75 = eff3_fx_mul24_3su(v31, 1528638720L);
-    int32_t v78 = EFF3_FX_ADD(eff3_fx_asr7(v75), (-654395929L));
-    int32_t v79 = eff3_fx_mul24_4ss(v31, v78);
-    int32_t v81 = EFF3_FX_ADD(eff3_fx_asr6(v79), 572661943L);
-    int32_t v82 = eff3_fx_mul24_4su(v31, v81);
-    int32_t v83 = EFF3_FX_ADD(eff3_fx_asr4(v82), (-715827881L));
+    int32_t v72 = eff3_fx_mul24_0su(v31, v71);
+    int32_t v73 = EFF3_FX_ADD(eff3_fx_asr1(v72), (-715827563L));
+    int32_t v75 = eff3_fx_mul24_0su(v31, 1528638720L);
+    int32_t v78 = EFF3_FX_ADD(eff3_fx_asr4(v75), (-654395929L));
+    int32_t v79 = eff3_fx_mul24_0ss(v31, v78);
+    int32_t v81 = EFF3_FX_ADD(eff3_fx_asr2(v79), 572661943L);
+    int32_t v82 = eff3_fx_mul24_0su(v31, v81);
+    int32_t v83 = EFF3_FX_ADD(v82, (-715827881L));
     int32_t v84 = eff3_fx_mul24_3us(v15, v73);
     int32_t v86 = eff3_fx_mul24_3us(v15, v83);
     int32_t v88 = eff3_fx_mul24_1su(v21, 1491308032L);
     int32_t v90 = -v88;
-    int32_t v93 = eff3_fx_mul24_2uu(v44, 1431655680L);
+    int32_t v93 = eff3_fx_mul24_1uu(v44, 1431655680L);
     int32_t v95 = eff3_fx_mul24_2ss(v84, v90);
-    int32_t v97 = EFF3_FX_ADD(eff3_fx_asr1(v93), v95);
-    int32_t v98 = eff3_fx_mul24_2ss(v21, v97);
+    int32_t v97 = EFF3_FX_ADD(v93, v95);
+    int32_t v98 = eff3_fx_mul24_0ss(v21, v97);
     int32_t v100 = eff3_fx_mul24_1uu(v59, 1491308032L);
     int32_t v102 = -v100;
-    int32_t v104 = EFF3_FX_ADD(eff3_fx_asr3(v98), v102);
+    int32_t v104 = EFF3_FX_ADD(eff3_fx_asr1(v98), v102);
     int32_t v105 = eff3_fx_mul24_2ss(v25, v97);
-    int32_t v107 = eff3_fx_mul24_2uu(v58, 1431655680L);
+    int32_t v107 = eff3_fx_mul24_0uu(v58, 1431655680L);
     int32_t v109 = eff3_fx_mul24_2ss(v86, v90);
-    int32_t v111 = EFF3_FX_ADD(eff3_fx_asr2(v107), v109);
+    int32_t v111 = EFF3_FX_ADD(v107, v109);
     int32_t v112 = eff3_fx_mul24_2ss(v2, v104);
     out->J[0][0] = eff3_fx_to_float(v112, -54);
     int32_t v113 = eff3_fx_mul24_2ss(v2, v105);
@@ -1629,15 +1534,15 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     int32_t v118 = -v116;
     int32_t v123 = EFF3_FX_ADD(eff3_fx_asr1(v118), eff3_fx_asr1(v88));
     int32_t v125 = eff3_fx_mul24_2ss(v84, v123);
-    int32_t v127 = EFF3_FX_ADD(eff3_fx_asr1(v93), v125);
-    int32_t v128 = eff3_fx_mul24_2ss(v21, v127);
-    int32_t v131 = EFF3_FX_ADD(eff3_fx_asr2(v128), v100);
-    int32_t v132 = eff3_fx_mul24_2ss(v25, v127);
+    int32_t v127 = EFF3_FX_ADD(v93, v125);
+    int32_t v128 = eff3_fx_mul24_0ss(v21, v127);
+    int32_t v131 = EFF3_FX_ADD(v128, v100);
+    int32_t v132 = eff3_fx_mul24_0ss(v25, v127);
     int32_t v134 = eff3_fx_mul24_2uu(v59, 1291510784L);
     int32_t v136 = -v134;
-    int32_t v138 = EFF3_FX_ADD(eff3_fx_asr3(v132), eff3_fx_asr1(v136));
+    int32_t v138 = EFF3_FX_ADD(eff3_fx_asr1(v132), eff3_fx_asr1(v136));
     int32_t v140 = eff3_fx_mul24_2ss(v86, v123);
-    int32_t v142 = EFF3_FX_ADD(eff3_fx_asr2(v107), v140);
+    int32_t v142 = EFF3_FX_ADD(v107, v140);
     int32_t v143 = eff3_fx_mul24_2su(v4, v131);
     out->J[0][1] = eff3_fx_to_float(v143, -55);
     int32_t v144 = eff3_fx_mul24_2ss(v4, v138);
@@ -1646,13 +1551,13 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     out->J[2][1] = eff3_fx_to_float(v145, -55);
     int32_t v150 = EFF3_FX_ADD(eff3_fx_asr1(v116), eff3_fx_asr1(v88));
     int32_t v152 = eff3_fx_mul24_2ss(v84, v150);
-    int32_t v154 = EFF3_FX_ADD(eff3_fx_asr1(v93), v152);
-    int32_t v155 = eff3_fx_mul24_2ss(v21, v154);
-    int32_t v158 = EFF3_FX_ADD(eff3_fx_asr2(v155), v100);
-    int32_t v159 = eff3_fx_mul24_2ss(v25, v154);
-    int32_t v162 = EFF3_FX_ADD(eff3_fx_asr3(v159), eff3_fx_asr1(v134));
+    int32_t v154 = EFF3_FX_ADD(v93, v152);
+    int32_t v155 = eff3_fx_mul24_0ss(v21, v154);
+    int32_t v158 = EFF3_FX_ADD(v155, v100);
+    int32_t v159 = eff3_fx_mul24_0ss(v25, v154);
+    int32_t v162 = EFF3_FX_ADD(eff3_fx_asr1(v159), eff3_fx_asr1(v134));
     int32_t v164 = eff3_fx_mul24_2ss(v86, v150);
-    int32_t v166 = EFF3_FX_ADD(eff3_fx_asr2(v107), v164);
+    int32_t v166 = EFF3_FX_ADD(v107, v164);
     int32_t v167 = eff3_fx_mul24_2su(v6, v158);
     out->J[0][2] = eff3_fx_to_float(v167, -55);
     int32_t v168 = eff3_fx_mul24_2su(v6, v162);
@@ -1688,11 +1593,11 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
         int32_t v1 = t[0];
         int32_t v2 = t[1];
         int32_t v3 = t[2];
-        int32_t v4 = eff3_fx_mul2ss(v1, v1);
-        int32_t v5 = eff3_fx_mul2ss(v2, v2);
-        int32_t v6 = EFF3_FX_ADD(eff3_fx_asr1(v4), eff3_fx_asr1(v5));
-        int32_t v7 = eff3_fx_mul2ss(v3, v3);
-        int32_t v8 = EFF3_FX_ADD(v6, eff3_fx_asr1(v7));
+        int32_t v4 = eff3_fx_mul1ss(v1, v1);
+        int32_t v5 = eff3_fx_mul1ss(v2, v2);
+        int32_t v6 = EFF3_FX_ADD(v4, v5);
+        int32_t v7 = eff3_fx_mul1ss(v3, v3);
+        int32_t v8 = EFF3_FX_ADD(v6, v7);
         n2 = v8;
     }
     if (n2 < 2246361LL)
@@ -1717,16 +1622,16 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
         int32_t v4 = rn;
         int32_t v5 = inv;
         int32_t v6 = v;
-        int32_t v8 = eff3_fx_mul7su(v6, 1245488285L);
-        int32_t v11 = EFF3_FX_ADD(eff3_fx_asr2(v8), 787386367L);
-        int32_t v12 = eff3_fx_mul7su(v6, v11);
-        int32_t v14 = EFF3_FX_ADD(eff3_fx_asr3(v12), 494387117L);
-        int32_t v15 = eff3_fx_mul7su(v6, v14);
-        int32_t v17 = EFF3_FX_ADD(eff3_fx_asr2(v15), 572532429L);
-        int32_t v18 = eff3_fx_mul7su(v6, v17);
-        int32_t v20 = EFF3_FX_ADD(eff3_fx_asr2(v18), 715829609L);
-        int32_t v21 = eff3_fx_mul7su(v6, v20);
-        int32_t v23 = EFF3_FX_ADD(eff3_fx_asr3(v21), 536870910L);
+        int32_t v8 = eff3_fx_mul5su(v6, 1245488285L);
+        int32_t v11 = EFF3_FX_ADD(v8, 787386367L);
+        int32_t v12 = eff3_fx_mul4su(v6, v11);
+        int32_t v14 = EFF3_FX_ADD(v12, 494387117L);
+        int32_t v15 = eff3_fx_mul5su(v6, v14);
+        int32_t v17 = EFF3_FX_ADD(v15, 572532429L);
+        int32_t v18 = eff3_fx_mul5su(v6, v17);
+        int32_t v20 = EFF3_FX_ADD(v18, 715829609L);
+        int32_t v21 = eff3_fx_mul4su(v6, v20);
+        int32_t v23 = EFF3_FX_ADD(v21, 536870910L);
         int32_t v24 = eff3_fx_mul3uu(v4, v23);
         int32_t v25 = eff3_fx_mul2uu(v5, v23);
         int32_t v27 = eff3_fx_mul3su(v1, v25);
@@ -1785,8 +1690,8 @@ EFF3_NOINLINE static eff3_real eff3_ntip(const int32_t dl[3], const int32_t t[3]
     int32_t v6 = t[2];
     int32_t v8 = EFF3_FX_ADD(eff3_fx_asr1(v1), eff3_fx_asr1(v2));
     int32_t v9 = EFF3_FX_ADD(v8, eff3_fx_asr1(v3));
-    int32_t v10 = eff3_fx_mul24_1su(v9, 1431655680L);
-    int32_t v12 = EFF3_FX_ADD(eff3_fx_asr2(v10), 773094113L);
+    int32_t v10 = eff3_fx_mul24_0su(v9, 1431655680L);
+    int32_t v12 = EFF3_FX_ADD(eff3_fx_asr1(v10), 773094113L);
     aux[0] = v12;
     int32_t v14 = -v1;
     int32_t v16 = EFF3_FX_ADD(v14, eff3_fx_asr1(v2));
@@ -1797,42 +1702,42 @@ EFF3_NOINLINE static eff3_real eff3_ntip(const int32_t dl[3], const int32_t t[3]
     int32_t v21 = EFF3_FX_ADD(v20, v3);
     int32_t v22 = eff3_fx_mul24_2su(v21, 1291510784L);
     aux[2] = v22;
-    int32_t v24 = eff3_fx_mul24_2ss(v18, v18);
-    int32_t v26 = eff3_fx_mul24_3ss(v22, v22);
-    int32_t v28 = EFF3_FX_ADD(eff3_fx_asr1(v24), eff3_fx_asr2(v26));
+    int32_t v24 = eff3_fx_mul24_1ss(v18, v18);
+    int32_t v26 = eff3_fx_mul24_1ss(v22, v22);
+    int32_t v28 = EFF3_FX_ADD(v24, v26);
     aux[3] = v28;
     int32_t v30 = eff3_fx_mul24_2su(v28, 1720285952L);
     int32_t v32 = -v30;
     int32_t v35 = EFF3_FX_ADD(eff3_fx_asr6(v32), 763470873L);
-    int32_t v36 = eff3_fx_mul24_4su(v28, v35);
-    int32_t v38 = EFF3_FX_ADD(eff3_fx_asr6(v36), (-715827563L));
-    int32_t v39 = eff3_fx_mul24_4ss(v28, v38);
-    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr5(v39), 536870912L);
+    int32_t v36 = eff3_fx_mul24_0su(v28, v35);
+    int32_t v38 = EFF3_FX_ADD(eff3_fx_asr2(v36), (-715827563L));
+    int32_t v39 = eff3_fx_mul24_0ss(v28, v38);
+    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr1(v39), 536870912L);
     aux[4] = v41;
-    int32_t v43 = eff3_fx_mul24_3su(v28, 1528638720L);
-    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr7(v43), (-872527905L));
-    int32_t v47 = eff3_fx_mul24_3ss(v28, v46);
-    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr6(v47), 572661943L);
-    int32_t v50 = eff3_fx_mul24_4su(v28, v49);
-    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr5(v50), (-715827881L));
-    int32_t v53 = eff3_fx_mul24_4ss(v28, v52);
-    int32_t v55 = EFF3_FX_ADD(eff3_fx_asr4(v53), 536870912L);
+    int32_t v43 = eff3_fx_mul24_0su(v28, 1528638720L);
+    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr4(v43), (-872527905L));
+    int32_t v47 = eff3_fx_mul24_0ss(v28, v46);
+    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr3(v47), 572661943L);
+    int32_t v50 = eff3_fx_mul24_0su(v28, v49);
+    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr1(v50), (-715827881L));
+    int32_t v53 = eff3_fx_mul24_0ss(v28, v52);
+    int32_t v55 = EFF3_FX_ADD(v53, 536870912L);
     aux[5] = v55;
     int32_t v56 = eff3_fx_mul24_3uu(v12, v41);
     aux[6] = v56;
-    int32_t v57 = eff3_fx_mul24_2su(v18, v56);
-    int32_t v59 = eff3_fx_mul24_3su(v22, v56);
-    int32_t v61 = eff3_fx_mul24_3uu(v12, v55);
+    int32_t v57 = eff3_fx_mul24_0su(v18, v56);
+    int32_t v59 = eff3_fx_mul24_0su(v22, v56);
+    int32_t v61 = eff3_fx_mul24_1uu(v12, v55);
     int32_t v62 = -v4;
-    int32_t v63 = EFF3_FX_ADD(eff3_fx_asr3(v57), v62);
+    int32_t v63 = EFF3_FX_ADD(eff3_fx_asr1(v57), v62);
     aux[7] = v63;
     fx = v63;
     int32_t v64 = -v5;
-    int32_t v65 = EFF3_FX_ADD(eff3_fx_asr4(v59), v64);
+    int32_t v65 = EFF3_FX_ADD(eff3_fx_asr1(v59), v64);
     aux[8] = v65;
     fy = v65;
     int32_t v66 = -v6;
-    int32_t v67 = EFF3_FX_ADD(eff3_fx_asr2(v61), v66);
+    int32_t v67 = EFF3_FX_ADD(v61, v66);
     aux[9] = v67;
     fz = v67;
     return eff3_norm2(fx, fy, fz, -32);
@@ -1853,48 +1758,48 @@ EFF3_NOINLINE static void eff3_ngrad(const int32_t aux[EFF3_NAUX], int32_t g[3],
     int32_t v12 = eff3_fx_mul24_3su(v4, 1290214400L);
     int32_t v14 = -v12;
     int32_t v17 = EFF3_FX_ADD(eff3_fx_asr6(v14), 763470873L);
-    int32_t v18 = eff3_fx_mul24_4su(v4, v17);
-    int32_t v20 = EFF3_FX_ADD(eff3_fx_asr5(v18), (-715827563L));
+    int32_t v18 = eff3_fx_mul24_0su(v4, v17);
+    int32_t v20 = EFF3_FX_ADD(eff3_fx_asr1(v18), (-715827563L));
     mid[0] = v20;
-    int32_t v22 = eff3_fx_mul24_3su(v4, 1528638720L);
-    int32_t v25 = EFF3_FX_ADD(eff3_fx_asr7(v22), (-654395929L));
-    int32_t v26 = eff3_fx_mul24_4ss(v4, v25);
-    int32_t v28 = EFF3_FX_ADD(eff3_fx_asr6(v26), 572661943L);
-    int32_t v29 = eff3_fx_mul24_4su(v4, v28);
-    int32_t v31 = EFF3_FX_ADD(eff3_fx_asr4(v29), (-715827881L));
+    int32_t v22 = eff3_fx_mul24_0su(v4, 1528638720L);
+    int32_t v25 = EFF3_FX_ADD(eff3_fx_asr4(v22), (-654395929L));
+    int32_t v26 = eff3_fx_mul24_0ss(v4, v25);
+    int32_t v28 = EFF3_FX_ADD(eff3_fx_asr2(v26), 572661943L);
+    int32_t v29 = eff3_fx_mul24_0su(v4, v28);
+    int32_t v31 = EFF3_FX_ADD(v29, (-715827881L));
     mid[1] = v31;
-    int32_t v32 = eff3_fx_mul24_2ss(v2, v8);
-    int32_t v33 = eff3_fx_mul24_2ss(v3, v9);
-    int32_t v34 = EFF3_FX_ADD(eff3_fx_asr1(v32), eff3_fx_asr1(v33));
+    int32_t v32 = eff3_fx_mul24_1ss(v2, v8);
+    int32_t v33 = eff3_fx_mul24_1ss(v3, v9);
+    int32_t v34 = EFF3_FX_ADD(v32, v33);
     mid[2] = v34;
-    int32_t v35 = eff3_fx_mul24_3ss(v20, v34);
+    int32_t v35 = eff3_fx_mul24_1ss(v20, v34);
     int32_t v36 = eff3_fx_mul24_2ss(v10, v31);
-    int32_t v37 = EFF3_FX_ADD(eff3_fx_asr2(v35), v36);
+    int32_t v37 = EFF3_FX_ADD(v35, v36);
     mid[3] = v37;
-    int32_t v39 = eff3_fx_mul24_3us(v5, v34);
-    int32_t v40 = eff3_fx_mul24_3us(v6, v10);
-    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr1(v39), eff3_fx_asr1(v40));
+    int32_t v39 = eff3_fx_mul24_2us(v5, v34);
+    int32_t v40 = eff3_fx_mul24_2us(v6, v10);
+    int32_t v41 = EFF3_FX_ADD(v39, v40);
     int32_t v42 = eff3_fx_mul24_3us(v5, v8);
     mid[4] = v42;
     int32_t v43 = eff3_fx_mul24_3us(v5, v9);
     mid[5] = v43;
-    int32_t v44 = eff3_fx_mul24_2ss(v2, v37);
-    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr1(v42), eff3_fx_asr1(v44));
+    int32_t v44 = eff3_fx_mul24_1ss(v2, v37);
+    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr1(v42), v44);
     int32_t v47 = eff3_fx_mul24_2us(v1, v46);
-    int32_t v48 = eff3_fx_mul24_2ss(v3, v37);
-    int32_t v50 = EFF3_FX_ADD(eff3_fx_asr1(v43), eff3_fx_asr1(v48));
+    int32_t v48 = eff3_fx_mul24_1ss(v3, v37);
+    int32_t v50 = EFF3_FX_ADD(eff3_fx_asr1(v43), v48);
     int32_t v51 = eff3_fx_mul24_3us(v1, v50);
-    int32_t v52 = eff3_fx_mul24_2su(v41, 1431655680L);
+    int32_t v52 = eff3_fx_mul24_0su(v41, 1431655680L);
     int32_t v54 = eff3_fx_mul24_2su(v47, 1491308032L);
     int32_t v56 = -v54;
     int32_t v58 = eff3_fx_mul24_1su(v51, 1291510784L);
     int32_t v60 = -v58;
-    int32_t v62 = EFF3_FX_ADD(eff3_fx_asr3(v52), v56);
+    int32_t v62 = EFF3_FX_ADD(eff3_fx_asr1(v52), v56);
     g[0] = eff3_fx_asr1(v62);
-    int32_t v65 = EFF3_FX_ADD(eff3_fx_asr2(v52), v54);
+    int32_t v65 = EFF3_FX_ADD(v52, v54);
     int32_t v67 = EFF3_FX_ADD(eff3_fx_asr2(v65), eff3_fx_asr1(v60));
     g[1] = v67;
-    int32_t v71 = EFF3_FX_ADD(eff3_fx_asr2(v52), v54);
+    int32_t v71 = EFF3_FX_ADD(v52, v54);
     int32_t v74 = EFF3_FX_ADD(eff3_fx_asr2(v71), eff3_fx_asr1(v58));
     g[2] = v74;
 }
@@ -1920,61 +1825,61 @@ EFF3_NOINLINE static void eff3_nhess(const int32_t aux[EFF3_NAUX], const int32_t
     int32_t v19 = eff3_fx_mul16_3(v4, 1290207232L);
     int32_t v21 = -v19;
     int32_t v24 = EFF3_FX_ADD(eff3_fx_asr5(v21), 763470873L);
-    int32_t v26 = eff3_fx_mul16_3(v4, 1146486784L);
-    int32_t v29 = EFF3_FX_ADD(eff3_fx_asr6(v26), (-654395929L));
-    int32_t v30 = eff3_fx_mul16_4(v4, v29);
-    int32_t v32 = EFF3_FX_ADD(eff3_fx_asr5(v30), 572661943L);
+    int32_t v26 = eff3_fx_mul16(v4, 1146486784L);
+    int32_t v29 = EFF3_FX_ADD(eff3_fx_asr3(v26), (-654395929L));
+    int32_t v30 = eff3_fx_mul16(v4, v29);
+    int32_t v32 = EFF3_FX_ADD(eff3_fx_asr1(v30), 572661943L);
     int32_t v33 = eff3_fx_mul16_3(v5, v5);
     int32_t v34 = eff3_fx_mul16_3(v5, v11);
-    int32_t v35 = eff3_fx_mul16_4(v4, v33);
+    int32_t v35 = eff3_fx_mul16_1(v4, v33);
     int32_t v36 = eff3_fx_mul16_3(v6, v6);
-    int32_t v37 = EFF3_FX_ADD(eff3_fx_asr3(v35), v36);
-    int32_t v38 = eff3_fx_mul16_4(v4, v34);
+    int32_t v37 = EFF3_FX_ADD(v35, v36);
+    int32_t v38 = eff3_fx_mul16(v4, v34);
     int32_t v40 = eff3_fx_mul16_3(v6, v12);
-    int32_t v42 = EFF3_FX_ADD(v33, eff3_fx_asr4(v38));
+    int32_t v42 = EFF3_FX_ADD(v33, v38);
     int32_t v43 = EFF3_FX_ADD(v42, v40);
     int32_t v44 = eff3_fx_mul16_3(v11, v11);
-    int32_t v45 = eff3_fx_mul16_3(v4, v44);
+    int32_t v45 = eff3_fx_mul16(v4, v44);
     int32_t v46 = eff3_fx_mul16_3(v12, v12);
-    int32_t v47 = EFF3_FX_ADD(v34, eff3_fx_asr4(v45));
+    int32_t v47 = EFF3_FX_ADD(v34, eff3_fx_asr1(v45));
     int32_t v48 = EFF3_FX_ADD(v47, v46);
-    int32_t v49 = eff3_fx_mul16_3(v13, v24);
-    int32_t v50 = eff3_fx_mul16_3(v10, v32);
-    int32_t v51 = EFF3_FX_ADD(eff3_fx_asr3(v49), eff3_fx_asr1(v50));
+    int32_t v49 = eff3_fx_mul16(v13, v24);
+    int32_t v50 = eff3_fx_mul16_2(v10, v32);
+    int32_t v51 = EFF3_FX_ADD(v49, v50);
     int32_t v52 = eff3_fx_mul16_2(v1, v14);
     int32_t v54 = eff3_fx_mul16_2(v1, v1);
-    int32_t v55 = eff3_fx_mul16_3(v33, v54);
-    int32_t v56 = EFF3_FX_ADD(eff3_fx_asr3(v55), v52);
-    int32_t v57 = eff3_fx_mul16_4(v1, v48);
-    int32_t v58 = EFF3_FX_ADD(eff3_fx_asr4(v57), v51);
+    int32_t v55 = eff3_fx_mul16(v33, v54);
+    int32_t v56 = EFF3_FX_ADD(v55, v52);
+    int32_t v57 = eff3_fx_mul16(v1, v48);
+    int32_t v58 = EFF3_FX_ADD(v57, v51);
     int32_t v59 = eff3_fx_mul16_3(v1, v58);
     int32_t v61 = eff3_fx_mul16_3(v1, v11);
-    int32_t v63 = eff3_fx_mul16_4(v1, v43);
-    int32_t v64 = EFF3_FX_ADD(eff3_fx_asr4(v63), v14);
-    int32_t v65 = eff3_fx_mul16_2(v2, v64);
-    int32_t v66 = EFF3_FX_ADD(eff3_fx_asr1(v65), eff3_fx_asr1(v15));
-    int32_t v67 = eff3_fx_mul16_2(v3, v64);
-    int32_t v68 = EFF3_FX_ADD(eff3_fx_asr1(v67), eff3_fx_asr1(v16));
+    int32_t v63 = eff3_fx_mul16(v1, v43);
+    int32_t v64 = EFF3_FX_ADD(v63, v14);
+    int32_t v65 = eff3_fx_mul16_1(v2, v64);
+    int32_t v66 = EFF3_FX_ADD(v65, eff3_fx_asr1(v15));
+    int32_t v67 = eff3_fx_mul16_1(v3, v64);
+    int32_t v68 = EFF3_FX_ADD(v67, eff3_fx_asr1(v16));
     int32_t v69 = eff3_fx_mul16_2(v2, v2);
     int32_t v70 = eff3_fx_mul16_3(v3, v3);
     int32_t v71 = eff3_fx_mul16_2(v2, v3);
-    int32_t v72 = eff3_fx_mul16_2(v59, v69);
+    int32_t v72 = eff3_fx_mul16(v59, v69);
     int32_t v74 = eff3_fx_mul16_2(v2, v8);
-    int32_t v75 = eff3_fx_mul16_2(v61, v74);
-    int32_t v78 = EFF3_FX_ADD(v56, eff3_fx_asr3(v72));
-    int32_t v79 = EFF3_FX_ADD(v78, eff3_fx_asr2(v75));
-    int32_t v80 = eff3_fx_mul16_2(v59, v70);
+    int32_t v75 = eff3_fx_mul16(v61, v74);
+    int32_t v78 = EFF3_FX_ADD(v56, eff3_fx_asr1(v72));
+    int32_t v79 = EFF3_FX_ADD(v78, v75);
+    int32_t v80 = eff3_fx_mul16(v59, v70);
     int32_t v82 = eff3_fx_mul16_2(v3, v9);
-    int32_t v83 = eff3_fx_mul16_2(v61, v82);
-    int32_t v86 = EFF3_FX_ADD(v56, eff3_fx_asr4(v80));
-    int32_t v87 = EFF3_FX_ADD(v86, eff3_fx_asr2(v83));
-    int32_t v88 = eff3_fx_mul16_3(v59, v71);
-    int32_t v90 = eff3_fx_mul16_2(v2, v9);
-    int32_t v91 = eff3_fx_mul16_2(v3, v8);
-    int32_t v92 = EFF3_FX_ADD(eff3_fx_asr1(v90), eff3_fx_asr1(v91));
+    int32_t v83 = eff3_fx_mul16(v61, v82);
+    int32_t v86 = EFF3_FX_ADD(v56, eff3_fx_asr2(v80));
+    int32_t v87 = EFF3_FX_ADD(v86, v83);
+    int32_t v88 = eff3_fx_mul16_1(v59, v71);
+    int32_t v90 = eff3_fx_mul16_1(v2, v9);
+    int32_t v91 = eff3_fx_mul16_1(v3, v8);
+    int32_t v92 = EFF3_FX_ADD(v90, v91);
     int32_t v93 = eff3_fx_mul16_2(v61, v92);
-    int32_t v95 = EFF3_FX_ADD(eff3_fx_asr2(v88), v93);
-    int32_t v96 = eff3_fx_mul16_1(v37, 1908867072L);
+    int32_t v95 = EFF3_FX_ADD(v88, v93);
+    int32_t v96 = eff3_fx_mul16(v37, 1908867072L);
     int32_t v98 = eff3_fx_mul16_1(v66, 1988427776L);
     int32_t v100 = -v98;
     int32_t v102 = eff3_fx_mul16_1(v68, 1722023936L);
@@ -1982,33 +1887,33 @@ EFF3_NOINLINE static void eff3_nhess(const int32_t aux[EFF3_NAUX], const int32_t
     int32_t v106 = eff3_fx_mul16_1(v79, 2071265280L);
     int32_t v108 = eff3_fx_mul16_1(v95, 1793785856L);
     int32_t v110 = eff3_fx_mul16_1(v87, 1553465344L);
-    int32_t v113 = EFF3_FX_ADD(eff3_fx_asr6(v96), v100);
+    int32_t v113 = EFF3_FX_ADD(eff3_fx_asr5(v96), v100);
     int32_t v114 = EFF3_FX_ADD(eff3_fx_asr2(v113), v106);
     h[0] = eff3_fx_asr1(v114);
-    int32_t v116 = EFF3_FX_ADD(eff3_fx_asr4(v96), v100);
+    int32_t v116 = EFF3_FX_ADD(eff3_fx_asr3(v96), v100);
     int32_t v118 = EFF3_FX_ADD(eff3_fx_asr1(v116), v104);
     int32_t v119 = -v106;
     int32_t v121 = EFF3_FX_ADD(eff3_fx_asr2(v118), v119);
     int32_t v123 = EFF3_FX_ADD(eff3_fx_asr1(v121), eff3_fx_asr2(v108));
     h[1] = eff3_fx_asr1(v123);
-    int32_t v126 = EFF3_FX_ADD(eff3_fx_asr4(v96), v100);
+    int32_t v126 = EFF3_FX_ADD(eff3_fx_asr3(v96), v100);
     int32_t v129 = EFF3_FX_ADD(eff3_fx_asr1(v126), v102);
     int32_t v131 = EFF3_FX_ADD(eff3_fx_asr2(v129), v119);
     int32_t v133 = -v108;
     int32_t v135 = EFF3_FX_ADD(eff3_fx_asr1(v131), eff3_fx_asr2(v133));
     h[2] = eff3_fx_asr1(v135);
-    int32_t v140 = EFF3_FX_ADD(eff3_fx_asr5(v96), v98);
+    int32_t v140 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
     int32_t v142 = EFF3_FX_ADD(eff3_fx_asr1(v140), v104);
     int32_t v143 = EFF3_FX_ADD(eff3_fx_asr1(v142), eff3_fx_asr1(v106));
     int32_t v146 = EFF3_FX_ADD(eff3_fx_asr1(v143), eff3_fx_asr2(v133));
     int32_t v148 = EFF3_FX_ADD(eff3_fx_asr1(v146), eff3_fx_asr1(v110));
     h[3] = v148;
-    int32_t v153 = EFF3_FX_ADD(eff3_fx_asr5(v96), v98);
+    int32_t v153 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
     int32_t v154 = EFF3_FX_ADD(eff3_fx_asr2(v153), eff3_fx_asr1(v106));
     int32_t v156 = -v110;
     int32_t v158 = EFF3_FX_ADD(eff3_fx_asr1(v154), v156);
     h[4] = eff3_fx_asr1(v158);
-    int32_t v163 = EFF3_FX_ADD(eff3_fx_asr5(v96), v98);
+    int32_t v163 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
     int32_t v166 = EFF3_FX_ADD(eff3_fx_asr1(v163), v102);
     int32_t v167 = EFF3_FX_ADD(eff3_fx_asr1(v166), eff3_fx_asr1(v106));
     int32_t v169 = EFF3_FX_ADD(eff3_fx_asr1(v167), eff3_fx_asr2(v108));
@@ -2053,10 +1958,13 @@ static int32_t eff3_step(eff3_real d, int j)
 
 /* One projected Newton step from dl: the free set from the gradient g (a bound whose gradient
  * points outwards holds its variable), the step for the 1 or 2 free variables from the Hessian h
- * in float (its diagonal when not positive definite); all three free: towards the arc, or without
- * one the bound variable of the smallest gradient stays. 0: no variable free (optimal). */
-static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32_t h[6], const int32_t *dls,
-                               int32_t step[3])
+ * in float (its diagonal when not positive definite); all three free: the bound variable of the
+ * smallest gradient stays (the nearest point of an unreachable target lies on the box's boundary).
+ * One free variable sj whose Hessian is old (reused) and which alone moved in the last step, by spj
+ * from where its gradient was gpj: the secant's curvature instead, when positive. 0: no variable
+ * free (optimal), or a step that is zero in every variable (converged). */
+static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32_t h[6], int sj, int32_t gpj,
+                               int32_t spj, int32_t step[3])
 {
     static const unsigned char hi_[3][3] EFF3_FLASH = {{0, 1, 2}, {1, 3, 4}, {2, 4, 5}};
     int fr[3], nf, a = -1, b = -1, j;
@@ -2069,11 +1977,6 @@ static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32
     if (nf == 0)
         return 0;  /* a corner or a face, every gradient outwards: optimal */
     if (nf == 3) {
-        if (dls) {
-            for (j = 0; j < 3; ++j)
-                step[j] = eff3_dl_of_dls(dls[j], j) - dl[j];
-            return 1;
-        }
         for (j = 0; j < 3; ++j) {  /* keep the bound variable of the smallest gradient */
             int32_t gj = g[j] < 0 ? -g[j] : g[j];
             if ((dl[j] <= eff3_lo(j) || dl[j] >= eff3_hi(j)) && (a < 0 || gj < (g[a] < 0 ? -g[a] : g[a])))
@@ -2094,7 +1997,15 @@ static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32
     }
     haa = h[EFF3_RD8(hi_[a][a])];
     if (b < 0) {
-        da = -eff3_fx_to_float(g[a], -29) / eff3_fx_to_float(haa > 0 ? haa : (haa < 0 ? -haa : 1), -23);
+        eff3_real ga = eff3_fx_to_float(g[a], -29), dg = 0.0f, sa = 0.0f;
+        if (a == sj) {
+            dg = ga - eff3_fx_to_float(gpj, -29);
+            sa = eff3_fx_to_float(spj, -36);
+        }
+        if ((dg > 0.0f && sa > 0.0f) || (dg < 0.0f && sa < 0.0f))
+            da = -ga * sa / dg;
+        else
+            da = -ga / eff3_fx_to_float(haa > 0 ? haa : (haa < 0 ? -haa : 1), -23);
     } else {
         /* 2 x 2: determinant and numerators in fixed point, one division */
         int32_t hbb = h[EFF3_RD8(hi_[b][b])], hab = h[EFF3_RD8(hi_[a][b])];
@@ -2112,7 +2023,7 @@ static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32
     step[a] = eff3_step(da, a);
     if (b >= 0)
         step[b] = eff3_step(db, b);
-    return 1;
+    return (step[0] | step[1] | step[2]) != 0;
 }
 
 /* The step scaled for the next trial after a rejected one: the minimum of the parabola through f,
@@ -2158,7 +2069,8 @@ static void eff3_nearest(const int32_t t[3], const int32_t *dls, int32_t dl[3])
     int32_t auxa[EFF3_NAUX], auxb[EFF3_NAUX], *aux = auxa, *auxt = auxb;
     int32_t trial[3], step[3], g[3], h[6], mid[6], d2[8];
     eff3_real f, ft;
-    int j, k, evals = 0, kb = 0;
+    int j, k, evals = 0, kb = 0, sj = -1, fresh;
+    int32_t gpj = 0, spj = 0;
     if (dls) {
         for (j = 0; j < 3; ++j)
             dl[j] = eff3_clampi(eff3_dl_of_dls(dls[j], j), eff3_lo(j), eff3_hi(j));
@@ -2170,74 +2082,74 @@ static void eff3_nearest(const int32_t t[3], const int32_t *dls, int32_t dl[3])
             int32_t v5 = EFF3_FX_ADD(v1, 0L);
             int32_t v7 = EFF3_FX_ADD(v2, 0L);
             int32_t v9 = EFF3_FX_ADD(v3, (-155135371L));
-            int32_t v10 = eff3_fx_mul16_2(v5, v5);
-            int32_t v11 = eff3_fx_mul16_2(v7, v7);
-            int32_t v12 = EFF3_FX_ADD(eff3_fx_asr1(v10), eff3_fx_asr1(v11));
-            int32_t v13 = eff3_fx_mul16_2(v9, v9);
-            int32_t v14 = EFF3_FX_ADD(v12, eff3_fx_asr1(v13));
+            int32_t v10 = eff3_fx_mul16_1(v5, v5);
+            int32_t v11 = eff3_fx_mul16_1(v7, v7);
+            int32_t v12 = EFF3_FX_ADD(v10, v11);
+            int32_t v13 = eff3_fx_mul16_1(v9, v9);
+            int32_t v14 = EFF3_FX_ADD(v12, v13);
             d2[0] = v14;
             int32_t v16 = EFF3_FX_ADD(v1, 62874714L);
             int32_t v18 = EFF3_FX_ADD(v2, 0L);
             int32_t v20 = EFF3_FX_ADD(v3, (-150954117L));
-            int32_t v21 = eff3_fx_mul16_2(v16, v16);
-            int32_t v22 = eff3_fx_mul16_2(v18, v18);
-            int32_t v23 = EFF3_FX_ADD(eff3_fx_asr1(v21), eff3_fx_asr1(v22));
-            int32_t v24 = eff3_fx_mul16_2(v20, v20);
-            int32_t v25 = EFF3_FX_ADD(v23, eff3_fx_asr1(v24));
+            int32_t v21 = eff3_fx_mul16_1(v16, v16);
+            int32_t v22 = eff3_fx_mul16_1(v18, v18);
+            int32_t v23 = EFF3_FX_ADD(v21, v22);
+            int32_t v24 = eff3_fx_mul16_1(v20, v20);
+            int32_t v25 = EFF3_FX_ADD(v23, v24);
             d2[1] = v25;
             int32_t v27 = EFF3_FX_ADD(v1, (-31437357L));
             int32_t v29 = EFF3_FX_ADD(v2, 54451099L);
             int32_t v30 = EFF3_FX_ADD(v3, (-150954117L));
-            int32_t v31 = eff3_fx_mul16_2(v27, v27);
-            int32_t v32 = eff3_fx_mul16_2(v29, v29);
-            int32_t v33 = EFF3_FX_ADD(eff3_fx_asr1(v31), eff3_fx_asr1(v32));
-            int32_t v34 = eff3_fx_mul16_2(v30, v30);
-            int32_t v35 = EFF3_FX_ADD(v33, eff3_fx_asr1(v34));
+            int32_t v31 = eff3_fx_mul16_1(v27, v27);
+            int32_t v32 = eff3_fx_mul16_1(v29, v29);
+            int32_t v33 = EFF3_FX_ADD(v31, v32);
+            int32_t v34 = eff3_fx_mul16_1(v30, v30);
+            int32_t v35 = EFF3_FX_ADD(v33, v34);
             d2[2] = v35;
             int32_t v37 = EFF3_FX_ADD(v1, 33818446L);
             int32_t v39 = EFF3_FX_ADD(v2, 58575267L);
             int32_t v41 = EFF3_FX_ADD(v3, (-162387497L));
-            int32_t v42 = eff3_fx_mul16_2(v37, v37);
-            int32_t v43 = eff3_fx_mul16_2(v39, v39);
-            int32_t v44 = EFF3_FX_ADD(eff3_fx_asr1(v42), eff3_fx_asr1(v43));
-            int32_t v45 = eff3_fx_mul16_2(v41, v41);
-            int32_t v46 = EFF3_FX_ADD(v44, eff3_fx_asr1(v45));
+            int32_t v42 = eff3_fx_mul16_1(v37, v37);
+            int32_t v43 = eff3_fx_mul16_1(v39, v39);
+            int32_t v44 = EFF3_FX_ADD(v42, v43);
+            int32_t v45 = eff3_fx_mul16_1(v41, v41);
+            int32_t v46 = EFF3_FX_ADD(v44, v45);
             d2[3] = v46;
             int32_t v47 = EFF3_FX_ADD(v1, (-31437357L));
             int32_t v49 = EFF3_FX_ADD(v2, (-54451099L));
             int32_t v50 = EFF3_FX_ADD(v3, (-150954117L));
-            int32_t v51 = eff3_fx_mul16_2(v47, v47);
-            int32_t v52 = eff3_fx_mul16_2(v49, v49);
-            int32_t v53 = EFF3_FX_ADD(eff3_fx_asr1(v51), eff3_fx_asr1(v52));
-            int32_t v54 = eff3_fx_mul16_2(v50, v50);
-            int32_t v55 = EFF3_FX_ADD(v53, eff3_fx_asr1(v54));
+            int32_t v51 = eff3_fx_mul16_1(v47, v47);
+            int32_t v52 = eff3_fx_mul16_1(v49, v49);
+            int32_t v53 = EFF3_FX_ADD(v51, v52);
+            int32_t v54 = eff3_fx_mul16_1(v50, v50);
+            int32_t v55 = EFF3_FX_ADD(v53, v54);
             d2[4] = v55;
             int32_t v56 = EFF3_FX_ADD(v1, 33818446L);
             int32_t v58 = EFF3_FX_ADD(v2, (-58575267L));
             int32_t v59 = EFF3_FX_ADD(v3, (-162387497L));
-            int32_t v60 = eff3_fx_mul16_2(v56, v56);
-            int32_t v61 = eff3_fx_mul16_2(v58, v58);
-            int32_t v62 = EFF3_FX_ADD(eff3_fx_asr1(v60), eff3_fx_asr1(v61));
-            int32_t v63 = eff3_fx_mul16_2(v59, v59);
-            int32_t v64 = EFF3_FX_ADD(v62, eff3_fx_asr1(v63));
+            int32_t v60 = eff3_fx_mul16_1(v56, v56);
+            int32_t v61 = eff3_fx_mul16_1(v58, v58);
+            int32_t v62 = EFF3_FX_ADD(v60, v61);
+            int32_t v63 = eff3_fx_mul16_1(v59, v59);
+            int32_t v64 = EFF3_FX_ADD(v62, v63);
             d2[5] = v64;
             int32_t v66 = EFF3_FX_ADD(v1, (-67636892L));
             int32_t v68 = EFF3_FX_ADD(v2, 0L);
             int32_t v69 = EFF3_FX_ADD(v3, (-162387497L));
-            int32_t v70 = eff3_fx_mul16_2(v66, v66);
-            int32_t v71 = eff3_fx_mul16_2(v68, v68);
-            int32_t v72 = EFF3_FX_ADD(eff3_fx_asr1(v70), eff3_fx_asr1(v71));
-            int32_t v73 = eff3_fx_mul16_2(v69, v69);
-            int32_t v74 = EFF3_FX_ADD(v72, eff3_fx_asr1(v73));
+            int32_t v70 = eff3_fx_mul16_1(v66, v66);
+            int32_t v71 = eff3_fx_mul16_1(v68, v68);
+            int32_t v72 = EFF3_FX_ADD(v70, v71);
+            int32_t v73 = eff3_fx_mul16_1(v69, v69);
+            int32_t v74 = EFF3_FX_ADD(v72, v73);
             d2[6] = v74;
             int32_t v76 = EFF3_FX_ADD(v1, 0L);
             int32_t v78 = EFF3_FX_ADD(v2, 0L);
             int32_t v80 = EFF3_FX_ADD(v3, (-193274251L));
-            int32_t v81 = eff3_fx_mul16_2(v76, v76);
-            int32_t v82 = eff3_fx_mul16_2(v78, v78);
-            int32_t v83 = EFF3_FX_ADD(eff3_fx_asr1(v81), eff3_fx_asr1(v82));
-            int32_t v84 = eff3_fx_mul16_2(v80, v80);
-            int32_t v85 = EFF3_FX_ADD(v83, eff3_fx_asr1(v84));
+            int32_t v81 = eff3_fx_mul16_1(v76, v76);
+            int32_t v82 = eff3_fx_mul16_1(v78, v78);
+            int32_t v83 = EFF3_FX_ADD(v81, v82);
+            int32_t v84 = eff3_fx_mul16_1(v80, v80);
+            int32_t v85 = EFF3_FX_ADD(v83, v84);
             d2[7] = v85;
         }
         for (k = 1; k < 8; ++k)
@@ -2249,9 +2161,10 @@ static void eff3_nearest(const int32_t t[3], const int32_t *dls, int32_t dl[3])
     f = eff3_ntip(dl, t, aux);
     while (evals < EFF3_NEWTON_EVALS) {
         eff3_ngrad(aux, g, mid);
-        if (evals < EFF3_NEWTON_HESSIANS)
+        fresh = evals < EFF3_NEWTON_HESSIANS;
+        if (fresh)
             eff3_nhess(aux, mid, h);
-        if (!eff3_newton_step(dl, g, h, dls, step))
+        if (!eff3_newton_step(dl, g, h, fresh ? -1 : sj, gpj, spj, step))
             return;
         for (;;) {
             EFF3_TRIAL(dl, step, trial);
@@ -2263,8 +2176,15 @@ static void eff3_nearest(const int32_t t[3], const int32_t *dls, int32_t dl[3])
                 return;
             eff3_shorten(dl, trial, g, f, ft, step);
         }
-        for (j = 0; j < 3; ++j)
+        sj = -1;  /* the one variable this step moved, if only one did: the next step's secant */
+        for (j = 0; j < 3; ++j) {
+            if (trial[j] != dl[j]) {
+                sj = sj == -1 ? j : 3;
+                gpj = g[j];
+                spj = trial[j] - dl[j];
+            }
             dl[j] = trial[j];
+        }
         {
             int32_t *sw = aux;
             aux = auxt;
