@@ -29,12 +29,12 @@
  *               triples against the mpmath reference and 200,000 random triples against a double
  *               build of this end-effector (itself within 9.6e-16 of mpmath), times a margin of 2
  *               (docs/verify.md), rounded up:
- *               x         1.2e-06
- *               y         1.1e-06
- *               z         5.6e-07
- *               J         2.6e-04
- *               dl        7.0e-07
- *               inverse   3.3e-06 (|forward(inverse(tip)) - tip| / D)
+ *               x         1.2e-07
+ *               y         7.2e-08
+ *               z         2.4e-07
+ *               J         1.9e-06
+ *               dl        1.2e-07
+ *               inverse   3.2e-06 (|forward(inverse(tip)) - tip| / D)
  *   workspace   D = 17.65 mm; lateral reach 15.75 mm;
  *               one MPAM at p_max: lateral 15.75 mm, z 37.81 mm (rest 45.00 mm)
  *

@@ -38,7 +38,7 @@ from numpy.polynomial import chebyshev as cheb
 
 from mpam_codegen.physics import effector as ef
 from mpam_codegen.tiers import fixpoint as fx
-from mpam_codegen.tiers.surrogate import PiecewiseFit
+from mpam_codegen.tiers.surrogate import PiecewiseFit, fit_through_derivative
 
 #: fraction of max_error each fit (kinematics, arc) may use
 FIT_SHARE = 0.125
@@ -506,7 +506,8 @@ def kinematics_rt(m: ef.EffectorModel, kf: KinFits, acts: list[ActuatorRt], jaco
 
 # ============================================================================ inverse programs
 #: trial evaluations the unreachable path may spend (docs/effector.md: from the clamped arc, with the parabola
-#: line search, 3 converge to within 3e-6 D of the nearest point on every target tried on eff3)
+#: line search and the secant step, 3 converge to within 1e-5 D of the nearest point on every target tried on
+#: eff3 and on the unseen scene effu of tests/test_effector_rt.py)
 NEWTON_EVALS = 3
 #: the Hessian is evaluated at the first steps only (while fewer evaluations than this were spent); the
 #: later steps reuse it
@@ -734,7 +735,9 @@ def build(eff: ef.EffectorScene, m: ef.EffectorModel, tiers, inverse_fits=None) 
     r = eff.range
     acts = []
     for k, (sc, mod, tier) in enumerate(zip(m.scenes, m.models, tiers)):
-        fit = [f for f in tier.s1_fits if f.field == "dl"][0]
+        # with the Jacobian, dl and ddl_dp from one table fitted through ddl_dp (one Horner gives both)
+        fit = fit_through_derivative(sc, mod) if eff.outputs.jacobian else None
+        fit = fit or [f for f in tier.s1_fits if f.field == "dl"][0]
         acts.append(actuator_rt(k, mod, fit, r.p_min, r.p_max, eff.outputs.jacobian))
     kin = kinematics_rt(m, kf, acts, eff.outputs.jacobian)
     if not eff.outputs.inverse:
