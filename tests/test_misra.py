@@ -44,7 +44,7 @@ CEILING = {
     "newton_double": {"required": 29, "clang": 28, "cppcheck": 2},
     "surrogate": {"required": 1, "cppcheck": 8},
     "q15": {"required": 2, "cppcheck": 1},
-    "effector_rt": {"required": 326, "clang": 8, "cppcheck": 1},
+    "effector_rt": {"required": 1, "clang": 2},
     "effector_casadi": {"required": 40, "clang": 8, "cppcheck": 14},
 }
 

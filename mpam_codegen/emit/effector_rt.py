@@ -8,6 +8,7 @@ effector header.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 
@@ -134,10 +135,60 @@ def source_data(eff: ef.EffectorScene, m: ef.EffectorModel, data: "rt.RtData") -
     return e
 
 
+_AVR_IF = "#if defined(__AVR__) && !defined(MPAM_FX_PORTABLE)\n"
+
+
+def _branches(code: str) -> list[tuple[int, int, str]]:
+    """The (start, end, "avr" or "host") spans of fixpoint.c.j2's AVR/portable branches."""
+    out = []
+    i = 0
+    while (i := code.find(_AVR_IF, i)) >= 0:
+        e = code.index("\n#else\n", i)
+        f = code.index("\n#endif\n", e)
+        out += [(i, e, "avr"), (e, f, "host")]
+        i = f
+    return out
+
+
+def unused_helpers_removed(code: str, P: str) -> str:
+    """``code`` without the fixed-point helpers of fixpoint.c.j2 (static inline ``P...`` functions) that
+    nothing calls in the configuration (AVR or portable) they are defined for (clang's -Wunused-function)."""
+    head = re.compile(rf"^static inline [^\n]*?\b({re.escape(P)}\w+)\(", re.M)
+    while True:
+        br = _branches(code)
+
+        def config(pos: int) -> str:
+            return next((c for a, b, c in br if a <= pos < b), "both")
+
+        def visible(cfg: str, drop: list[tuple[int, int]]) -> str:
+            cut = sorted([(a, b) for a, b, c in br if cfg != "both" and c != cfg] + drop, reverse=True)
+            t = code
+            for a, b in cut:
+                t = t[:a] + " " * (b - a) + t[b:]
+            return t
+
+        defs: dict[str, list[tuple[int, int, str]]] = {}
+        for m in head.finditer(code):
+            end = code.index("\n}\n", m.start()) + 3
+            defs.setdefault(m.group(1), []).append((m.start(), end, config(m.start())))
+        dead = []
+        for name, sp in defs.items():
+            own = [(a, b) for a, b, _ in sp]
+            for a, b, cfg in sp:
+                cfgs = ("avr", "host") if cfg == "both" else (cfg,)
+                if all(f"{name}(" not in visible(c, own) for c in cfgs):
+                    dead.append((a, b))
+        if not dead:
+            return code
+        for a, b in sorted(dead, reverse=True):
+            code = code[:a] + code[b:]
+
+
 def render_source(eff, m, data) -> str:
     e = source_data(eff, m, data)
-    return render("effector_rt.c.j2", e=e, P=e["P"], R=f"{eff.name}_real", ks=e["ks"], ks24=e["ks24"],
+    code = render("effector_rt.c.j2", e=e, P=e["P"], R=f"{eff.name}_real", ks=e["ks"], ks24=e["ks24"],
                   ks16=e["ks16"])
+    return unused_helpers_removed(code, e["P"])
 
 
 __all__ = ["source_data", "render_source"]

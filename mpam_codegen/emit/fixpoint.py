@@ -21,12 +21,20 @@ def _int(v: int) -> str:
     return f"{v}L" if v >= 0 else f"(-{-v}L)"
 
 
+def _lit(v: int) -> str:
+    """An int32 literal without a suffix, for an int32_t initialised or assigned (C gives a decimal
+    constant the first of int and long it fits; an explicit long is rule 10.3's wider type)."""
+    v = int(v)
+    if v < -(2 ** 31) + 1 or v >= 2 ** 31:
+        raise OverflowError(f"raw {v} does not fit int32")
+    return f"{v}" if v >= 0 else f"(-{-v})"
+
+
 def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mapping[str, str],
                var: str = "v", indent: str = "    ") -> list[str]:
     """The C lines computing ``prog``: ``inputs[name]`` is the C expression of an input's raw (or,
     for a float input, ``P + "from_float(x, e)"`` is applied when the name maps to ``("float", expr)``);
     ``outputs[name]`` the lvalue an output is stored to."""
-    U = P.upper()
     names: dict[int, str] = {}
     lines: list[str] = []
 
@@ -36,15 +44,16 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
         return names[n.id]
 
     def shifted(r: str, s: int) -> str:
-        """r * 2^-s: whole bytes by C shifts, the rest by the unrolled helpers."""
+        """r * 2^-s: whole bytes, then the remaining bits, by the helpers of fixpoint.c.j2 (no signed
+        shifts in C: MISRA C:2012 rule 10.1)."""
         if s == 0:
             return r
         q, b = divmod(abs(s), 8)
-        if s > 0:
-            x = f"({r} >> {8 * q})" if q else r
-            return f"{P}asr{b}({x})" if b else x
-        x = f"{U}SHL({r}, {8 * q})" if q else r
-        return f"{P}shl{b}({x})" if b else x
+        if q > 3:
+            raise ValueError(f"shift by {s} bits of an int32")
+        op = "asr" if s > 0 else "shl"
+        x = f"{P}{op}{8 * q}({r})" if q else r
+        return f"{P}{op}{b}({x})" if b else x
 
     fold = _folds(prog)
 
@@ -102,14 +111,14 @@ def statements(prog: Program, P: str, inputs: Mapping[str, str], outputs: Mappin
         elif n.kind == "const":
             if n.id not in by_ref and n.id not in pending:
                 continue  # only ever added: written as a literal at the sum's exponent
-            code = _int(round(n.value / 2.0 ** n.e))
+            code = _lit(round(n.value / 2.0 ** n.e))
         elif n.kind == "neg":
             code = f"-{ref(n.args[0])}"
         elif n.kind == "shr":
             code = use(n.args[0], n.k)
         elif n.kind == "add":
             a, b = (operand(x, s, n.e) for x, s in zip(n.args, n.shift))
-            code = f"{U}ADD({a}, {b})"
+            code = f"{P}add({a}, {b})"
         elif n.kind in ("mul", "mul16", "mul24"):
             k = n.k - fold.get(n.id, 0)
             if n.kind == "mul":
