@@ -39,13 +39,13 @@ TIERS = {
 #: ceilings, not goals.  Lower one when a change removes findings; never raise one.
 CEILING = {
     "generic": {"required": 25, "clang": 2, "cppcheck": 6},
-    "generic_double": {"required": 25, "clang": 20, "cppcheck": 6},
+    "generic_double": {"required": 25, "clang": 2, "cppcheck": 5},
     "newton": {"required": 1, "cppcheck": 2},
-    "newton_double": {"required": 29, "clang": 28, "cppcheck": 2},
+    "newton_double": {"required": 1, "cppcheck": 1},
     "surrogate": {"required": 1, "cppcheck": 8},
     "q15": {"required": 2, "cppcheck": 1},
     "effector_rt": {"required": 1, "clang": 2},
-    "effector_casadi": {"required": 40, "clang": 8, "cppcheck": 14},
+    "effector_casadi": {"required": 20, "clang": 5, "cppcheck": 9},
 }
 
 

@@ -10,7 +10,9 @@ or required rule broken in it:
   rule 14.4 and the real-typed zero of rule 10.3);
 * a status returned by a call tested against 0 (rule 14.4);
 * a comparison stored in a real variable written as the real it is (``a=(b<=c);`` ->
-  ``a=((b<=c) ? 1.0 : 0.0);``, exactly the value C converts it to: rule 10.3);
+  ``a=((b<=c) ? 1.0 : 0.0);``, exactly the value C converts it to: rule 10.3), and CasADi's logic
+  on reals likewise (``a=(b?c:0);``, ``a=(!b);``, ``a=(b&&c);``: each real tested against zero
+  by ``>=``/``<=``, so that a NaN stays true as in C; :func:`real_logic`);
 * CasADi's runtime helpers that the generic tier's rootfinder needs, written out again in the
   same operations (:data:`RUNTIME`), when CasADi's own text is the text they replace.
 
@@ -185,9 +187,32 @@ def real_comparisons(code: str) -> str:
                   r"\1\2\3=((\4\5\6) ? 1.0 : 0.0);", code, flags=re.M)
 
 
+def _zero(v: str) -> str:
+    """``v`` is zero, as an essentially Boolean test without == on reals (clang's -Wfloat-equal): true
+    for +-0 only, false for NaN (C's truth of a NaN is true)."""
+    return f"(({v}>=0.0) && ({v}<=0.0))"
+
+
+def real_logic(code: str) -> str:
+    """CasADi's logic on reals (``a=(b?c:0);``, ``a=(!b);``, ``a=(b&&c);``, ``a=(b||c);``) with each real
+    tested explicitly and the result the real C converts it to (rules 10.3 and 14.4):
+    ``b ? c : 0`` is ``b == 0 ? 0.0 : c``, ``!b`` is ``b == 0 ? 1.0 : 0.0``, and so on."""
+    v = _REALVAR
+    code = re.sub(rf"^(\s*)({v})(\s*)=\s*\(({v})\s*\?\s*({v})\s*:\s*0\s*\);",
+                  lambda m: f"{m[1]}{m[2]}{m[3]}=({_zero(m[4])} ? 0.0 : {m[5]});", code, flags=re.M)
+    code = re.sub(rf"^(\s*)({v})(\s*)=\s*\(\s*!\s*({v})\s*\);",
+                  lambda m: f"{m[1]}{m[2]}{m[3]}=({_zero(m[4])} ? 1.0 : 0.0);", code, flags=re.M)
+    code = re.sub(rf"^(\s*)({v})(\s*)=\s*\(({v})\s*&&\s*({v})\s*\);",
+                  lambda m: f"{m[1]}{m[2]}{m[3]}=(({_zero(m[4])} || {_zero(m[5])}) ? 0.0 : 1.0);", code, flags=re.M)
+    code = re.sub(rf"^(\s*)({v})(\s*)=\s*\(({v})\s*\|\|\s*({v})\s*\);",
+                  lambda m: f"{m[1]}{m[2]}{m[3]}=(({_zero(m[4])} && {_zero(m[5])}) ? 0.0 : 1.0);", code, flags=re.M)
+    return code
+
+
 def casadi_misra(code: str) -> str:
     """All rewrites of the module docstring, in order."""
     code = null_pointers(code)
     code = tested_calls(code)
     code = real_comparisons(code)
+    code = real_logic(code)
     return braced(code)
