@@ -38,14 +38,14 @@ TIERS = {
 #: The open findings per tier (tool or MISRA category -> count) measured when this test was written:
 #: ceilings, not goals.  Lower one when a change removes findings; never raise one.
 CEILING = {
-    "generic": {"required": 25, "clang": 2, "cppcheck": 6},
-    "generic_double": {"required": 25, "clang": 2, "cppcheck": 5},
+    "generic": {"required": 1, "cppcheck": 6},
+    "generic_double": {"required": 1, "cppcheck": 5},
     "newton": {"required": 1, "cppcheck": 2},
     "newton_double": {"required": 1, "cppcheck": 1},
     "surrogate": {"required": 1, "cppcheck": 8},
-    "q15": {"required": 2, "cppcheck": 1},
+    "q15": {"required": 1, "cppcheck": 1},
     "effector_rt": {"required": 1, "clang": 2},
-    "effector_casadi": {"required": 20, "clang": 5, "cppcheck": 9},
+    "effector_casadi": {"required": 2, "clang": 5, "cppcheck": 9},
 }
 
 

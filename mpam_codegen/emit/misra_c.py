@@ -14,7 +14,8 @@ or required rule broken in it:
   on reals likewise (``a=(b?c:0);``, ``a=(!b);``, ``a=(b&&c);``: each real tested against zero
   by ``>=``/``<=``, so that a NaN stays true as in C; :func:`real_logic`);
 * CasADi's runtime helpers that the generic tier's rootfinder needs, written out again in the
-  same operations (:data:`RUNTIME`), when CasADi's own text is the text they replace.
+  same operations (:data:`RUNTIME`), when CasADi's own text is the text they replace, and its
+  element copies without dead pointer steps (:func:`copies`).
 
 The float rewrite of :mod:`mpam_codegen.emit.casadi_c` runs afterwards (``0.0`` -> ``0.0f``).
 """
@@ -209,8 +210,125 @@ def real_logic(code: str) -> str:
     return code
 
 
+# --------------------------------------------------------------------------- CasADi's runtime helpers
+#: helper -> (CasADi's text, the same operations written for MISRA C:2012): pointers tested against
+#: NULL and ints against 0 (14.4), real zeros and constants as reals (10.3, 10.4: the value C converts
+#: the int to), a real tested against 0 by >=/<= (a NaN stays "nonzero", as in C; clang's
+#: -Wfloat-equal), a pointer stepped by indexing (10.3), the const struct's pointers read by a
+#: non-const parameter (11.8: the pointed-to arrays were never const).  Each pair applies only where
+#: CasADi's text is exactly the text it replaces (another CasADi version: left as it is).
+RUNTIME: dict[str, list[tuple[str, str]]] = {
+    "copy": [("  if (y) {\n    if (x) {", "  if (y != NULL) {\n    if (x != NULL) {")],
+    "clear": [("  if (x) {\n    for (i=0; i<n; ++i) *x++ = 0;", "  if (x != NULL) {\n    for (i=0; i<n; ++i) *x++ = 0.0;")],
+    "norm_inf": [("  casadi_real ret = 0;", "  casadi_real ret = 0.0;")],
+    "if_else": [("{ return c!=0 ? x : y;}", "{ return ((c>=0.0) && (c<=0.0)) ? y : x;}")],
+    "house": [("  sigma=0;", "  sigma=0.0;"),
+              ("  sigma_is_zero = sigma==0;", "  sigma_is_zero = ((sigma>=0.0) && (sigma<=0.0)) ? 1.0 : 0.0;"),
+              ("  v0_nonpos = v0<=0;", "  v0_nonpos = (v0<=0.0) ? 1.0 : 0.0;"),
+              ("casadi_if_else(sigma_is_zero, 1,", "casadi_if_else(sigma_is_zero, 1.0,"),
+              ("casadi_if_else(sigma_is_zero, 2*v0_nonpos, -1/(s*v[0]));",
+               "casadi_if_else(sigma_is_zero, 2.0*v0_nonpos, -1.0/(s*v[0]));")],
+    "qr": [("   for (r=0; r<nrow; ++r) x[r] = 0;", "   for (r=0; r<nrow; ++r) x[r] = 0.0;"),
+           ("       alpha = 0;", "       alpha = 0.0;"),
+           ("       x[r] = 0;", "       x[r] = 0.0;"),
+           ("       x[v_row[k]] = 0;", "       x[v_row[k]] = 0.0;")],
+    "qr_mv": [("    c = tr ? c1 : ncol-1-c1;", "    c = (tr != 0) ? c1 : ncol-1-c1;"),
+              ("    alpha=0;", "    alpha=0.0;")],
+    "qr_trs": [("  if (tr) {", "  if (tr != 0) {")],
+    "qr_solve": [("    if (tr) {", "    if (tr != 0) {"),
+                 ("      for (c=0; c<nrow_ext; ++c) w[c] = 0;", "      for (c=0; c<nrow_ext; ++c) w[c] = 0.0;"),
+                 ("    x += ncol;", "    x = &x[ncol];")],
+    "newton": [("static int casadi_newton(const struct casadi_newton_mem* m) {",
+                "static int casadi_newton(struct casadi_newton_mem* m) {"),
+               ("    if (m->abstol>0 && ", "    if (m->abstol>0.0 && "),
+               ("    if (m->abstol_step>0 && ", "    if (m->abstol_step>0.0 && ")],
+    "densify": [("  if (!y) return;", "  if (y == NULL) return;"),
+                ("  if (!x) return;", "  if (x == NULL) return;"),
+                ("  if (tr) {", "  if (tr != 0) {"),
+                ("CASADI_CAST(casadi_real, *x++)", "*x++"),
+                ("CASADI_CAST(casadi_real, *x++)", "*x++"),
+                ("      y += nrow_x;", "      y = &y[nrow_x];")],
+    "axpy": [("  if (!x || !y) return;", "  if ((x == NULL) || (y == NULL)) return;")],
+}
+
+
+def _function_span(code: str, name: str) -> tuple[int, int] | None:
+    m = re.search(rf"^static [^;{{]*?\bcasadi_{name}\(", code, re.M)
+    if not m:
+        return None
+    j = code.index("{", m.end())
+    return m.start(), _match(code, j)
+
+
+def runtime(code: str) -> str:
+    """CasADi's runtime helpers rewritten by :data:`RUNTIME`; CASADI_CAST dropped when nothing uses it."""
+    for name, pairs in RUNTIME.items():
+        span = _function_span(code, name)
+        if span is None:
+            continue
+        a, b = span
+        body = code[a:b]
+        for old, new in pairs:
+            if old in body:
+                body = body.replace(old, new, 1)
+        code = code[:a] + body + code[b:]
+    if "CASADI_CAST(" not in code.replace("#define CASADI_CAST(x,y)", ""):
+        code = code.replace("#define CASADI_CAST(x,y) ((x) y)\n", "")
+    return code
+
+
+_ONE = re.compile(r"for \(rr=\(&(w\d+)\), cs=(w\d+)\+(\d+); cs!=\2\+(\d+); cs\+=1\) \*rr\+\+ = \*cs;")
+_MANY = re.compile(r"for \(rr=(w\d+)\+(\d+), cs=(w\d+); rr!=\1\+(\d+); rr\+=1\) \*rr = \*cs\+\+;")
+
+
+def _reset_next(code: str, i: int, var: str) -> bool:
+    """The next use of ``var`` after code[i] assigns it (its value after a copy loop is dead)."""
+    m = re.compile(rf"\b{var}\b\s*(=?)(=?)").search(code, i)
+    return m is None or (m.group(1) == "=" and m.group(2) == "")
+
+
+def copies(code: str) -> str:
+    """CasADi's element copies whose pointer steps are dead afterwards (rule 2.2): one element
+    ``for (rr=(&wA), cs=wB+k; cs!=wB+k+1; cs+=1) *rr++ = *cs;`` as ``wA = wB[k];``, several
+    ``for (rr=wA+j, cs=wB; rr!=wA+n; rr+=1) *rr = *cs++;`` (n <= 8) element by element."""
+    out, i = [], 0
+    for m in _ONE.finditer(code):
+        if int(m[4]) != int(m[3]) + 1 or not (_reset_next(code, m.end(), "rr") and _reset_next(code, m.end(), "cs")):
+            continue
+        out += [code[i:m.start()], f"{m[1]} = {m[2]}[{m[3]}];"]
+        i = m.end()
+    code = "".join(out) + code[i:]
+    out, i = [], 0
+    for m in _MANY.finditer(code):
+        j0, n = int(m[2]), int(m[4]) - int(m[2])
+        if not 0 < n <= 8 or not (_reset_next(code, m.end(), "rr") and _reset_next(code, m.end(), "cs")):
+            continue
+        out += [code[i:m.start()], " ".join(f"{m[1]}[{j0 + t}] = {m[3]}[{t}];" for t in range(n))]
+        i = m.end()
+    return _unused_pointers_dropped("".join(out) + code[i:])
+
+
+def _unused_pointers_dropped(code: str) -> str:
+    """CasADi's copy pointers rr and cs no longer declared in a function that does not use them."""
+    out, i = [], 0
+    for m in re.finditer(r"^static int casadi_f\d+\([^)]*\)\s*\{", code, re.M):
+        if m.start() < i:
+            continue
+        end = _match(code, m.end() - 1)
+        body = code[m.start():end]
+        for var in ("rr", "cs"):
+            if len(re.findall(rf"\b{var}\b", body)) == 1:
+                body = re.sub(rf", \*{var}\b(?=[,;])", "", body, count=1)
+                body = re.sub(rf"(?<=[\s,])\*{var}, ", "", body, count=1)
+        out += [code[i:m.start()], body]
+        i = end
+    return "".join(out) + code[i:]
+
+
 def casadi_misra(code: str) -> str:
     """All rewrites of the module docstring, in order."""
+    code = runtime(code)
+    code = copies(code)
     code = null_pointers(code)
     code = tested_calls(code)
     code = real_comparisons(code)
