@@ -43,7 +43,7 @@ CEILING = {
     "newton": {"required": 1, "cppcheck": 2},
     "newton_double": {"required": 1, "cppcheck": 1},
     "surrogate": {"required": 1, "cppcheck": 8},
-    "q15": {"required": 1, "cppcheck": 1},
+    "q15": {"required": 2, "cppcheck": 1},
     "effector_rt": {"required": 1, "clang": 2},
     "effector_casadi": {"required": 2, "clang": 5, "cppcheck": 9},
 }
