@@ -168,8 +168,9 @@ def test_build_twice_is_byte_identical(tmp_path, monkeypatch):
     The build cache (if the package has one) is bypassed, so both builds really run."""
     monkeypatch.setattr(build, "_build_cache_dir", lambda: None, raising=False)
     monkeypatch.setenv("MPAM_CODEGEN_SWEEP_CACHE", "off")  # the exhaustive sweep of every float runs twice too
-    # a narrow range across P_c: the build sweeps every float of it (4.6 million, seconds with the generic tier)
-    sc = H.variant("ship", "generic", "float").changed("range", p_min=55e3, p_max=70e3).changed(name="c_twice")
+    # a narrow range across P_c: the build sweeps every float of it (25 million, seconds with the generic tier;
+    # narrower, max |p_o| is so small that the generic float p_o misses max_error, normalized by it)
+    sc = H.variant("ship", "generic", "float").changed("range", p_min=55e3, p_max=300e3).changed(name="c_twice")
     for d in ("a", "b"):
         build.build_scene(sc, tmp_path / d, log=lambda s: None)
     for suffix in (".h", ".c"):

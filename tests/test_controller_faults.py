@@ -780,7 +780,10 @@ def _flood() -> Result:
             f"ticks {dticks} over {_ms(dt)} ms: the 1 kHz tick did not keep up {where}"
         kicks = [c for c in rec.kicks if c > rec.event("uart " + flood)]
         gap = max(y - x for x, y in zip(kicks, kicks[1:]))
-        assert gap < WDT_CYCLES // 4, f"main loop pass of {_ms(gap)} ms: little watchdog margin"
+        # half the watchdog period: the main loop pass under a flood is one command (a setpoint: the
+        # model inverse, 2 ms for the surrogate since issue 10) plus a forward and telemetry, with the
+        # 1 kHz tick taking its share (docs/controller.md)
+        assert gap < WDT_CYCLES // 2, f"main loop pass of {_ms(gap)} ms: little watchdog margin"
         times.append(ts - tf)
         notes.append((len(before), len([x for x in e if x[0] == "2"]), int(d[1][1][3]), gap))
     skipped = max(n[2] for n in notes)

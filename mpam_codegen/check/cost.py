@@ -254,7 +254,13 @@ def dl1_counts(tier: Tier) -> Counter:
     evaluates the dl table only (the others are skipped), a CasADi stage computes everything."""
     if tier.s1_fits:
         return fits_counts([f for f in tier.s1_fits if f.field == "dl"])
-    return op_counts(tier.s1)
+    body = op_counts(tier.s1)
+    if getattr(tier, "s1_nodes", None) is not None:  # newton's node table: each evaluation locates its node
+        body["nodes_row"] += 1
+        if tier.s1_nodes.kx:
+            body["add"] += 1
+            body["div"] += 1
+    return body
 
 
 def inverse_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
