@@ -24,6 +24,23 @@
 #define EFF3_RD8(x) (x)
 #endif
 
+/* The contract's input classes on the bit pattern (issue 10): no compiler flag changes them
+ * (-ffast-math assumes no NaN and no Inf and may flush denormals). The order key of a float
+ * orders like its value, -0 and +0 alike. */
+static int32_t eff3_key(float x)
+{
+    uint32_t b;
+    memcpy(&b, &x, sizeof b);
+    return (b & 0x80000000UL) != 0UL ? -(int32_t)(b & 0x7fffffffUL) : (int32_t)b;
+}
+
+static int eff3_finite(float x)
+{
+    uint32_t b;
+    memcpy(&b, &x, sizeof b);
+    return (b & 0x7fffffffUL) < 0x7f800000UL;
+}
+
 /* ---------------------------------------------------------------- fixed point
  * A value v is an int32 raw r with v = r * 2^e, e fixed at build time for every value
  * (mpam_codegen/tiers/fixpoint.py; docs/effector.md). eff3_fx_mul<k> is the product's bits
@@ -1270,11 +1287,12 @@ static int eff3_m0_fwd(eff3_real p, int32_t *dl, int32_t *ddl)
 {
     int status = EFF3_OK;
     int32_t pr;
-    if (!(p >= EFF3_P_MIN && p <= EFF3_P_MAX)) {
-        if (!(p == p && p <= EFF3_REAL_MAX && p >= -EFF3_REAL_MAX)) {
+    if (!eff3_finite(p) || eff3_key(p) < eff3_key(EFF3_P_MIN) ||
+        eff3_key(p) > eff3_key(EFF3_P_MAX)) {
+        if (!eff3_finite(p)) {
             p = EFF3_P_MIN;
             status = EFF3_NOT_FINITE;
-        } else if (p < EFF3_P_MIN) {
+        } else if (eff3_key(p) < eff3_key(EFF3_P_MIN)) {
             p = EFF3_P_MIN;
             status = EFF3_BELOW_RANGE;
         } else {
@@ -2200,7 +2218,7 @@ int eff3_inverse(const eff3_real tip[3], eff3_real p[3])
     int32_t tr[3], dls[3], dl[3];
     int status = EFF3_OK, arc, i;
     for (i = 0; i < 3; ++i) {
-        if (!(tip[i] == tip[i] && tip[i] <= EFF3_REAL_MAX && tip[i] >= -EFF3_REAL_MAX)) {
+        if (!eff3_finite(tip[i])) {
             p[0] = EFF3_P_MIN;
             p[1] = EFF3_P_MIN;
             p[2] = EFF3_P_MIN;

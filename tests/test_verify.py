@@ -86,6 +86,9 @@ def _check_report(name: str, out: str, actuator: bool) -> None:
 @pytest.mark.parametrize("name", shipped())
 def test_shipped_scene_passes_verify(name):
     r = H.job(f"verify_{name}").result(timeout=5400)
+    if load(name).target.real == "q15":  # checked at every code by its build and tests/test_q15.py
+        assert r.returncode == 2 and "tests/test_q15.py" in r.stderr and "\n" not in r.stderr.strip(), r.stderr
+        return
     assert r.returncode == 0, f"verify {name} failed:\n{r.stdout}\n{r.stderr[-3000:]}"
     print(f"\n{r.stdout}")
     _check_report(name, r.stdout, name in ACTUATORS)

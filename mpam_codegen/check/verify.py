@@ -19,7 +19,7 @@ from mpam_codegen.check import contract as contract_check
 from mpam_codegen.check import exhaustive
 from mpam_codegen.check.accuracy import measure_forward
 from mpam_codegen.physics.model import Model
-from mpam_codegen.spec import EffectorScene, contract
+from mpam_codegen.spec import EffectorScene, SceneError, contract
 
 #: The sampled sweep's stride below P_C and over the inverse's displacements.
 SAMPLED_STRIDE = 101
@@ -152,6 +152,10 @@ def verify_effector(eff, gen_dir: Path, work: Path, exhaustive_sweep: bool, log)
 def verify(scene, gen_dir: Path, work: Path, exhaustive_sweep: bool = False, log=print) -> Report:
     """Every check of docs/verify.md on ``gen_dir/<name>.{h,c}`` (the build's pair of ``scene``)."""
     t0 = time.monotonic()
+    if not isinstance(scene, EffectorScene) and scene.target.real == "q15":
+        raise SceneError(f"{scene.source}: [target] real = \"q15\": verify checks float and double pairs; a q15 "
+                         "build is checked at every one of its 65,536 codes by the build itself and by "
+                         "tests/test_q15.py (docs/q15.md)")
     if isinstance(scene, EffectorScene):
         rep = verify_effector(scene, Path(gen_dir), Path(work), exhaustive_sweep, log)
     else:
