@@ -222,12 +222,7 @@ def stage_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
     if use_s0:
         out["s0"] = wrapper + op_counts(tier.s0)
     if use_s1:
-        body = fits_counts(tier.s1_fits) if tier.s1_fits else op_counts(tier.s1)
-        if tier.s1_nodes is not None:  # the newton tier's node table: locate the node, read its row
-            body["nodes_row"] += 1
-            if tier.s1_nodes.kx:  # nodes even in s / (s + kx): an addition and a division more
-                body["add"] += 1
-                body["div"] += 1
+        body = fits_counts(tier.s1_fits) if tier.s1_fits else op_counts(tier.s1) + node_table_counts(tier)
         out["s1"] = wrapper + body
     return out
 
@@ -254,13 +249,16 @@ def dl1_counts(tier: Tier) -> Counter:
     evaluates the dl table only (the others are skipped), a CasADi stage computes everything."""
     if tier.s1_fits:
         return fits_counts([f for f in tier.s1_fits if f.field == "dl"])
-    body = op_counts(tier.s1)
-    if getattr(tier, "s1_nodes", None) is not None:  # newton's node table: each evaluation locates its node
-        body["nodes_row"] += 1
-        if tier.s1_nodes.kx:
-            body["add"] += 1
-            body["div"] += 1
-    return body
+    return op_counts(tier.s1) + node_table_counts(tier)
+
+
+def node_table_counts(tier: Tier) -> Counter:
+    """The newton tier's node table, per evaluation of its contact stage: locate the node, read its row
+    (nodes even in s / (s + kx): an addition and a division more); nothing for other tiers."""
+    nt = getattr(tier, "s1_nodes", None)
+    if nt is None:
+        return Counter()
+    return Counter({"nodes_row": 1, "add": 1, "div": 1}) if nt.kx else Counter({"nodes_row": 1})
 
 
 def inverse_counts(scene: Scene, model: Model, tier: Tier) -> dict[str, Counter]:
