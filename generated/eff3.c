@@ -10,8 +10,9 @@
 
 #include <float.h>
 #include <math.h>
+#include <stdbool.h>
+#include <stddef.h>
 #include <stdint.h>
-#include <string.h>
 
 #if defined(__AVR__)
 #include <avr/pgmspace.h>
@@ -24,23 +25,6 @@
 #define EFF3_RD8(x) (x)
 #endif
 
-/* The contract's input classes on the bit pattern (issue 10): no compiler flag changes them
- * (-ffast-math assumes no NaN and no Inf and may flush denormals). The order key of a float
- * orders like its value, -0 and +0 alike. */
-static int32_t eff3_key(float x)
-{
-    uint32_t b;
-    memcpy(&b, &x, sizeof b);
-    return (b & 0x80000000UL) != 0UL ? -(int32_t)(b & 0x7fffffffUL) : (int32_t)b;
-}
-
-static int eff3_finite(float x)
-{
-    uint32_t b;
-    memcpy(&b, &x, sizeof b);
-    return (b & 0x7fffffffUL) < 0x7f800000UL;
-}
-
 /* ---------------------------------------------------------------- fixed point
  * A value v is an int32 raw r with v = r * 2^e, e fixed at build time for every value
  * (mpam_codegen/tiers/fixpoint.py; docs/effector.md). eff3_fx_mul<k> is the product's bits
@@ -49,7 +33,47 @@ static int eff3_finite(float x)
 /* Shifts by a constant: whole bytes in C (avr-gcc moves registers), the remaining 1..7 bits
  * unrolled (avr-gcc -Os loops over every bit of a 32-bit shift, 7 cycles each, and does not
  * move the bytes first for counts such as 11 or 19). */
+/* Arithmetic shifts (floor(x / 2^s)) in unsigned arithmetic (MISRA C:2012 rule 10.1: no shift of
+ * a signed operand): x's bits shifted, the sign filled in. */
+static inline int32_t eff3_fx_sra(int32_t x, uint8_t s)
+{
+    uint32_t m = (x < 0) ? 0xffffffffu : 0u;
+    uint32_t u = (((uint32_t)x ^ m) >> s) ^ m;
+    return (int32_t)u;
+}
+/* Sum modulo 2^32 (the exponents guarantee the result fits). */
+static inline int32_t eff3_fx_add(int32_t x, int32_t y)
+{
+    uint32_t u = (uint32_t)x + (uint32_t)y;
+    return (int32_t)u;
+}
+/* x 2^s modulo 2^32 */
+static inline int32_t eff3_fx_lsl(int32_t x, uint8_t s)
+{
+    uint32_t u = (uint32_t)x << s;
+    return (int32_t)u;
+}
+static inline int32_t eff3_fx_shl8(int32_t x)
+{
+    uint32_t u = (uint32_t)x << 8;
+    return (int32_t)u;
+}
+/* the upper 16 and 8 bits, sign-extended: x >> 16 and x >> 24 (avr-gcc moves registers) */
+static inline int32_t eff3_fx_asr16(int32_t x)
+{
+    uint32_t u = (uint32_t)x >> 16;
+    int16_t h = (int16_t)(uint16_t)u;
+    return (int32_t)h;
+}
 #if defined(__AVR__) && !defined(MPAM_FX_PORTABLE)
+/* x >> 8: three bytes moved down, the top one the sign (what avr-gcc does with x >> 8) */
+static inline __attribute__((always_inline)) int32_t eff3_fx_asr8(int32_t x)
+{
+    __asm__(
+        "mov %A0, %B0\n\t" "mov %B0, %C0\n\t" "mov %C0, %D0\n\t" "clr %D0\n\t" "sbrc %C0, 7\n\t" "com %D0\n\t"
+        : "+r"(x));
+    return x;
+}
 static inline __attribute__((always_inline)) int32_t eff3_fx_asr1(int32_t x)
 {
     __asm__(
@@ -152,18 +176,6 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_asr6(int32_t x)
         : "+r"(x));
     return x;
 }
-static inline __attribute__((always_inline)) int32_t eff3_fx_shl6(int32_t x)
-{
-    __asm__(
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        "lsl %A0\n\t" "rol %B0\n\t" "rol %C0\n\t" "rol %D0\n\t"
-        : "+r"(x));
-    return x;
-}
 static inline __attribute__((always_inline)) int32_t eff3_fx_asr7(int32_t x)
 {
     __asm__(
@@ -191,22 +203,44 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_shl7(int32_t x)
     return x;
 }
 #else
-#define eff3_fx_asr1(x) ((int32_t)(x) >> 1)
-#define eff3_fx_shl1(x) ((int32_t)((uint32_t)(x) << 1))
-#define eff3_fx_asr2(x) ((int32_t)(x) >> 2)
-#define eff3_fx_shl2(x) ((int32_t)((uint32_t)(x) << 2))
-#define eff3_fx_asr3(x) ((int32_t)(x) >> 3)
-#define eff3_fx_shl3(x) ((int32_t)((uint32_t)(x) << 3))
-#define eff3_fx_asr4(x) ((int32_t)(x) >> 4)
-#define eff3_fx_shl4(x) ((int32_t)((uint32_t)(x) << 4))
-#define eff3_fx_asr5(x) ((int32_t)(x) >> 5)
-#define eff3_fx_shl5(x) ((int32_t)((uint32_t)(x) << 5))
-#define eff3_fx_asr6(x) ((int32_t)(x) >> 6)
-#define eff3_fx_shl6(x) ((int32_t)((uint32_t)(x) << 6))
-#define eff3_fx_asr7(x) ((int32_t)(x) >> 7)
-#define eff3_fx_shl7(x) ((int32_t)((uint32_t)(x) << 7))
+static inline int32_t eff3_fx_asr8(int32_t x)
+{
+    return eff3_fx_sra(x, 8u);
+}
+static inline int32_t eff3_fx_asr1(int32_t x)
+{
+    return eff3_fx_sra(x, 1u);
+}
+static inline int32_t eff3_fx_shl1(int32_t x)
+{
+    uint32_t u = (uint32_t)x << 1;
+    return (int32_t)u;
+}
+static inline int32_t eff3_fx_asr2(int32_t x)
+{
+    return eff3_fx_sra(x, 2u);
+}
+static inline int32_t eff3_fx_asr3(int32_t x)
+{
+    return eff3_fx_sra(x, 3u);
+}
+static inline int32_t eff3_fx_asr4(int32_t x)
+{
+    return eff3_fx_sra(x, 4u);
+}
+static inline int32_t eff3_fx_asr5(int32_t x)
+{
+    return eff3_fx_sra(x, 5u);
+}
+static inline int32_t eff3_fx_asr6(int32_t x)
+{
+    return eff3_fx_sra(x, 6u);
+}
+static inline int32_t eff3_fx_asr7(int32_t x)
+{
+    return eff3_fx_sra(x, 7u);
+}
 #endif
-#define EFF3_FX_SHL(x, k) ((int32_t)((uint32_t)(x) << (k)))
 
 #if defined(__AVR__) && !defined(MPAM_FX_PORTABLE)
 /* unsigned a b from bit 24 up (13 MULs, any registers; the products at bytes 3..5 summed
@@ -268,8 +302,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul0su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)b;
+    }
     return (int32_t)r;
 }
 
@@ -299,10 +334,12 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul0ss(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)b;
-    if (b < 0)
+    }
+    if (b < 0) {
         r -= (uint32_t)a;
+    }
     return (int32_t)r;
 }
 
@@ -333,8 +370,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul1su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl1(b);
+    }
     return (int32_t)r;
 }
 
@@ -365,10 +403,12 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul1ss(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl1(b);
-    if (b < 0)
+    }
+    if (b < 0) {
         r -= (uint32_t)eff3_fx_shl1(a);
+    }
     return (int32_t)r;
 }
 
@@ -431,8 +471,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul2su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl2(b);
+    }
     return (int32_t)r;
 }
 
@@ -497,8 +538,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul3su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl3(b);
+    }
     return (int32_t)r;
 }
 
@@ -532,8 +574,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul4su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl4(b);
+    }
     return (int32_t)r;
 }
 
@@ -568,8 +611,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul5su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl5(b);
+    }
     return (int32_t)r;
 }
 
@@ -606,8 +650,9 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul7su(int32_t a, i
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t), [x1] "=&r"(x1), [x2] "=&r"(x2)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
+    if (a < 0) {
         r -= (uint32_t)eff3_fx_shl7(b);
+    }
     return (int32_t)r;
 }
 
@@ -655,8 +700,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_0su(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)b & 0xffffff00u;
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= h;
+    }
     return (int32_t)r;
 }
 
@@ -680,10 +727,14 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_0ss(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)b & 0xffffff00u;
-    if (b < 0)
-        r -= (uint32_t)a & 0xffffff00u;
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= h;
+    }
+    if (b < 0) {
+        uint32_t h = (uint32_t)a & 0xffffff00u;
+        r -= h;
+    }
     return (int32_t)r;
 }
 
@@ -732,8 +783,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_1su(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)b & 0xffffff00u));
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl1((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -758,10 +811,14 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_1ss(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)b & 0xffffff00u));
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl1((int32_t)((uint32_t)a & 0xffffff00u));
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl1((int32_t)h);
+    }
+    if (b < 0) {
+        uint32_t h = (uint32_t)a & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl1((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -812,8 +869,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_2us(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl2((int32_t)((uint32_t)a & 0xffffff00u));
+    if (b < 0) {
+        uint32_t h = (uint32_t)a & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl2((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -839,8 +898,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_2su(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl2((int32_t)((uint32_t)b & 0xffffff00u));
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl2((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -866,10 +927,14 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_2ss(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl2((int32_t)((uint32_t)b & 0xffffff00u));
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl2((int32_t)((uint32_t)a & 0xffffff00u));
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl2((int32_t)h);
+    }
+    if (b < 0) {
+        uint32_t h = (uint32_t)a & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl2((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -922,8 +987,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_3us(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (b < 0)
-        r -= (uint32_t)eff3_fx_shl3((int32_t)((uint32_t)a & 0xffffff00u));
+    if (b < 0) {
+        uint32_t h = (uint32_t)a & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl3((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -950,8 +1017,10 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_3su(int32_t a
         : [r] "=&r"(r), [z] "=&r"(z), [t] "=&r"(t)
         : [a] "r"(a), [b] "r"(b)
         : "r0");
-    if (a < 0)
-        r -= (uint32_t)eff3_fx_shl3((int32_t)((uint32_t)b & 0xffffff00u));
+    if (a < 0) {
+        uint32_t h = (uint32_t)b & 0xffffff00u;
+        r -= (uint32_t)eff3_fx_shl3((int32_t)h);
+    }
     return (int32_t)r;
 }
 
@@ -959,7 +1028,7 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul24_3su(int32_t a
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul16(int32_t a, int32_t b)
 {
     int32_t r;
-    int16_t x = (int16_t)(a >> 16), y = (int16_t)(b >> 16);
+    int16_t x = (int16_t)(uint16_t)((uint32_t)a >> 16), y = (int16_t)(uint16_t)((uint32_t)b >> 16);
     uint8_t z = 0;
     __asm__(
         "muls %B[x], %B[y]\n\t" "movw %C[r], r0\n\t"
@@ -978,7 +1047,7 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul16(int32_t a, in
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_1(int32_t a, int32_t b)
 {
     int32_t r;
-    int16_t x = (int16_t)(a >> 16), y = (int16_t)(b >> 16);
+    int16_t x = (int16_t)(uint16_t)((uint32_t)a >> 16), y = (int16_t)(uint16_t)((uint32_t)b >> 16);
     uint8_t z = 0;
     __asm__(
         "muls %B[x], %B[y]\n\t" "movw %C[r], r0\n\t"
@@ -998,7 +1067,7 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_1(int32_t a, 
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_2(int32_t a, int32_t b)
 {
     int32_t r;
-    int16_t x = (int16_t)(a >> 16), y = (int16_t)(b >> 16);
+    int16_t x = (int16_t)(uint16_t)((uint32_t)a >> 16), y = (int16_t)(uint16_t)((uint32_t)b >> 16);
     uint8_t z = 0;
     __asm__(
         "muls %B[x], %B[y]\n\t" "movw %C[r], r0\n\t"
@@ -1019,7 +1088,7 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_2(int32_t a, 
 static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_3(int32_t a, int32_t b)
 {
     int32_t r;
-    int16_t x = (int16_t)(a >> 16), y = (int16_t)(b >> 16);
+    int16_t x = (int16_t)(uint16_t)((uint32_t)a >> 16), y = (int16_t)(uint16_t)((uint32_t)b >> 16);
     uint8_t z = 0;
     __asm__(
         "muls %B[x], %B[y]\n\t" "movw %C[r], r0\n\t"
@@ -1039,6 +1108,13 @@ static inline __attribute__((always_inline)) int32_t eff3_fx_mul16_3(int32_t a, 
 }
 
 #else
+/* floor(p / 2^s) modulo 2^32, 0 <= s < 64 (unsigned: rule 10.1) */
+static int32_t eff3_fx_hi(int64_t p, uint8_t s)
+{
+    uint64_t m = (p < 0) ? 0xffffffffffffffffULL : 0ULL;
+    uint64_t u = (((uint64_t)p ^ m) >> s) ^ m;
+    return (int32_t)(uint32_t)u;
+}
 static int64_t eff3_fx_prod(int32_t a, int32_t b)
 {
     uint32_t ua = (uint32_t)a, ub = (uint32_t)b;
@@ -1050,162 +1126,195 @@ static int64_t eff3_fx_prod(int32_t a, int32_t b)
 }
 static int32_t eff3_fx_mul0uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 32);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 32u);
 }
 static int32_t eff3_fx_mul0su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 32);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 32u);
 }
 static int32_t eff3_fx_mul0ss(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 32);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 32u);
 }
 static int32_t eff3_fx_mul1su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 31);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 31u);
 }
 static int32_t eff3_fx_mul1ss(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 31);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 31u);
 }
 static int32_t eff3_fx_mul2uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 30);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 30u);
 }
 static int32_t eff3_fx_mul2su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 30);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 30u);
 }
 static int32_t eff3_fx_mul3uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 29);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 29u);
 }
 static int32_t eff3_fx_mul3su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 29);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 29u);
 }
 static int32_t eff3_fx_mul4su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 28);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 28u);
 }
 static int32_t eff3_fx_mul5su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 27);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 27u);
 }
 static int32_t eff3_fx_mul7su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod(a, b) >> 25);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod(a, b), 25u);
 }
 static int64_t eff3_fx_prod24(int32_t a, int32_t b)
 {
-    int32_t A = a >> 8, B = b >> 8;  /* arithmetic */
+    int32_t A = eff3_fx_asr8(a), B = eff3_fx_asr8(b);
     uint32_t ua = (uint32_t)A & 0xffffffu, ub = (uint32_t)B & 0xffffffu;
     uint32_t d = (ua & 0xffu) * (ub & 0xffu);  /* the one byte product left out */
     return (int64_t)A * B - (int64_t)d;
 }
 static int32_t eff3_fx_mul24_0uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 16u);
 }
 static int32_t eff3_fx_mul24_0su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 16u);
 }
 static int32_t eff3_fx_mul24_0ss(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 16);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 16u);
 }
 static int32_t eff3_fx_mul24_1uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 15u);
 }
 static int32_t eff3_fx_mul24_1su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 15u);
 }
 static int32_t eff3_fx_mul24_1ss(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 15);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 15u);
 }
 static int32_t eff3_fx_mul24_2uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 14);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 14u);
 }
 static int32_t eff3_fx_mul24_2us(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 14);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 14u);
 }
 static int32_t eff3_fx_mul24_2su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 14);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 14u);
 }
 static int32_t eff3_fx_mul24_2ss(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 14);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 14u);
 }
 static int32_t eff3_fx_mul24_3uu(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 13);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 13u);
 }
 static int32_t eff3_fx_mul24_3us(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 13);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 13u);
 }
 static int32_t eff3_fx_mul24_3su(int32_t a, int32_t b)
 {
-    return (int32_t)(eff3_fx_prod24(a, b) >> 13);  /* arithmetic shift */
+    return eff3_fx_hi(eff3_fx_prod24(a, b), 13u);
 }
 static int32_t eff3_fx_mul16(int32_t a, int32_t b)
 {
-    return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 0);
+    int32_t p = eff3_fx_asr16(a) * eff3_fx_asr16(b);
+    uint32_t u = (uint32_t)p << 0;
+    return (int32_t)u;
 }
 static int32_t eff3_fx_mul16_1(int32_t a, int32_t b)
 {
-    return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 1);
+    int32_t p = eff3_fx_asr16(a) * eff3_fx_asr16(b);
+    uint32_t u = (uint32_t)p << 1;
+    return (int32_t)u;
 }
 static int32_t eff3_fx_mul16_2(int32_t a, int32_t b)
 {
-    return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 2);
+    int32_t p = eff3_fx_asr16(a) * eff3_fx_asr16(b);
+    uint32_t u = (uint32_t)p << 2;
+    return (int32_t)u;
 }
 static int32_t eff3_fx_mul16_3(int32_t a, int32_t b)
 {
-    return (int32_t)((uint32_t)((int32_t)(int16_t)(a >> 16) * (int16_t)(b >> 16)) << 3);
+    int32_t p = eff3_fx_asr16(a) * eff3_fx_asr16(b);
+    uint32_t u = (uint32_t)p << 3;
+    return (int32_t)u;
 }
 #endif
 
-/* Sum modulo 2^32 (the exponents guarantee the result fits). */
-#define EFF3_FX_ADD(x, y) ((int32_t)((uint32_t)(x) + (uint32_t)(y)))
 
-
+/* a float's bit pattern (C99 6.5.2.3: the bytes of the member last stored, read as the other) */
+typedef union {
+    float f;
+    uint32_t u;
+} eff3_fx_bits;
 
 /* raw -> float: converted, then its exponent field moved by e (exact; 0 stays 0). */
 static inline eff3_real eff3_fx_to_float(int32_t r, int e)
 {
-    float f = (float)r;
-    uint32_t b;
-    memcpy(&b, &f, sizeof b);
-    if (b << 1)
-        b += (uint32_t)(int32_t)e << 23;
-    memcpy(&f, &b, sizeof f);
-    return f;
+    eff3_fx_bits v;
+    v.f = (float)r;
+    if ((v.u << 1) != 0u) {
+        v.u += (uint32_t)(int32_t)e << 23;
+    }
+    return v.f;
 }
 
 /* float -> raw at exponent e: x 2^-e truncated toward zero (exact scaling; the caller keeps
  * |x 2^-e| < 2^31 and x finite). */
 static inline int32_t eff3_fx_from_float(eff3_real x, int e)
 {
-    uint32_t b;
+    eff3_fx_bits v;
     int16_t ex;
-    memcpy(&b, &x, sizeof b);
-    ex = (int16_t)((b >> 23) & 0xffu);
-    if (ex - e <= 0)
+    v.f = x;
+    ex = (int16_t)(uint16_t)((v.u >> 23) & 0xffu);
+    if (ex - e <= 0) {
         return 0;
-    b -= (uint32_t)(int32_t)e << 23;
-    memcpy(&x, &b, sizeof x);
-    return (int32_t)x;
+    }
+    v.u -= (uint32_t)(int32_t)e << 23;
+    return (int32_t)v.f;
 }
 
-#define EFF3_REAL_MAX FLT_MAX
+/* The contract's input classes on the bit pattern (issue 10): no compiler flag changes them
+ * (-ffast-math assumes no NaN and no Inf and may flush denormals). The order key of a float
+ * orders like its value, -0 and +0 alike. */
+static int32_t eff3_key(float x)
+{
+    eff3_fx_bits v;
+    int32_t k;
+    v.f = x;
+    if ((v.u & 0x80000000u) != 0u) {
+        uint32_t m = v.u & 0x7fffffffu;
+        k = -(int32_t)m;
+    } else {
+        k = (int32_t)v.u;
+    }
+    return k;
+}
+
+static bool eff3_finite(float x)
+{
+    eff3_fx_bits v;
+    v.f = x;
+    return (v.u & 0x7fffffffu) < 0x7f800000u;
+}
+
+
 #if defined(__GNUC__)
 #define EFF3_NOINLINE __attribute__((noinline))  /* large bodies stay apart (fewer registers spilled) */
 #else
@@ -1309,9 +1418,10 @@ static int eff3_m0_fwd(eff3_real p, int32_t *dl, int32_t *ddl)
         const int32_t *c;
         if (k >= 64u) {
             k = 63u;
-            u = 0x7fffffffL;
+            u = 0x7fffffff;
         } else {
-            u = (int32_t)((y & 4194303UL) << 9);
+            uint32_t w = (y & 4194303u) << 9;
+            u = (int32_t)w;
         }
         c = eff3_m0_tab[k];
         {
@@ -1325,14 +1435,14 @@ static int eff3_m0_fwd(eff3_real p, int32_t *dl, int32_t *ddl)
             int32_t v4 = c2;
             int32_t v5 = c3;
             int32_t v6 = eff3_fx_mul0ss(v1, v5);
-            int32_t v7 = EFF3_FX_ADD(eff3_fx_asr5(v6), v4);
-            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr5(v6), v7);
+            int32_t v7 = eff3_fx_add(eff3_fx_asr5(v6), v4);
+            int32_t v8 = eff3_fx_add(eff3_fx_asr5(v6), v7);
             int32_t v9 = eff3_fx_mul0ss(v1, v7);
-            int32_t v10 = EFF3_FX_ADD(eff3_fx_asr6(v9), v3);
+            int32_t v10 = eff3_fx_add(eff3_fx_asr6(v9), v3);
             int32_t v11 = eff3_fx_mul0ss(v1, v8);
-            int32_t v12 = EFF3_FX_ADD(eff3_fx_asr6(v11), v10);
+            int32_t v12 = eff3_fx_add(eff3_fx_asr6(v11), v10);
             int32_t v13 = eff3_fx_mul0ss(v1, v10);
-            int32_t v14 = EFF3_FX_ADD(eff3_fx_asr5(v13), v2);
+            int32_t v14 = eff3_fx_add(eff3_fx_asr5(v13), v2);
             *dl = v14;
             int32_t v15 = eff3_fx_mul2su(v12, 1521925577L);
             *ddl = v15;
@@ -1340,9 +1450,9 @@ static int eff3_m0_fwd(eff3_real p, int32_t *dl, int32_t *ddl)
     } else {
         int32_t v1 = pr;
         int32_t v2 = eff3_fx_mul0su(v1, 1649055231L);
-        *dl = eff3_fx_asr3((v2 >> 8));
-        int32_t v4 = 824527615L;
-        *ddl = eff3_fx_asr4((v4 >> 8));
+        *dl = eff3_fx_asr3(eff3_fx_asr8(v2));
+        int32_t v4 = 824527615;
+        *ddl = eff3_fx_asr4(eff3_fx_asr8(v4));
     }
     return status;
 }
@@ -1423,10 +1533,13 @@ static eff3_real eff3_m0_inv(int32_t dl)
         int32_t v1 = dl;
         int32_t v2 = eff3_fx_mul7su(v1, 1398281250L);
         p = v2;
-        if (p < 0L)
-            p = 0L;
-        else if (p > 481708L)
-            p = 481708L;
+        if (p < 0) {
+            p = 0;
+        } else if (p > 481708) {
+            p = 481708;
+        } else {
+            /* within the piece's pressures */
+        }
     } else {
         uint32_t y = (uint32_t)eff3_fx_mul0uu((dl > -610210514L ? dl : -610210514L) - -610210514L, 1889347427L);
         uint16_t k = (uint16_t)(y >> 22);
@@ -1434,9 +1547,10 @@ static eff3_real eff3_m0_inv(int32_t dl)
         const int32_t *c;
         if (k >= 64u) {
             k = 63u;
-            u = 0x7fffffffL;
+            u = 0x7fffffff;
         } else {
-            u = (int32_t)((y & 4194303UL) << 9);
+            uint32_t w = (y & 4194303u) << 9;
+            u = (int32_t)w;
         }
         c = eff3_m0_itab[k];
         {
@@ -1448,15 +1562,18 @@ static eff3_real eff3_m0_inv(int32_t dl)
             int32_t v3 = c1;
             int32_t v4 = c2;
             int32_t v5 = eff3_fx_mul0ss(v1, v4);
-            int32_t v6 = EFF3_FX_ADD(eff3_fx_asr4(v5), v3);
+            int32_t v6 = eff3_fx_add(eff3_fx_asr4(v5), v3);
             int32_t v7 = eff3_fx_mul0ss(v1, v6);
-            int32_t v8 = EFF3_FX_ADD(eff3_fx_asr4(v7), v2);
+            int32_t v8 = eff3_fx_add(eff3_fx_asr4(v7), v2);
             p = eff3_fx_asr7(v8);
         }
-        if (p < 481709L)
-            p = 481709L;
-        else if (p > 6400000L)
-            p = 6400000L;
+        if (p < 481709) {
+            p = 481709;
+        } else if (p > 6400000) {
+            p = 6400000;
+        } else {
+            /* within the piece's pressures */
+        }
     }
     return eff3_fx_to_float(p, -3);
 }
@@ -1480,35 +1597,35 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     int32_t v7 = eff3_fx_asr2(v1);
     int32_t v8 = eff3_fx_asr2(v3);
     int32_t v9 = eff3_fx_asr2(v5);
-    int32_t v11 = EFF3_FX_ADD(v7, v8);
-    int32_t v12 = EFF3_FX_ADD(v11, v9);
+    int32_t v11 = eff3_fx_add(v7, v8);
+    int32_t v12 = eff3_fx_add(v11, v9);
     int32_t v13 = eff3_fx_mul0su(v12, 1431655765L);
-    int32_t v15 = EFF3_FX_ADD(v13, 773094113L);
+    int32_t v15 = eff3_fx_add(v13, 773094113L);
     int32_t v17 = -v7;
-    int32_t v19 = EFF3_FX_ADD(eff3_fx_shl1(v17), v8);
-    int32_t v20 = EFF3_FX_ADD(v19, v9);
+    int32_t v19 = eff3_fx_add(eff3_fx_shl1(v17), v8);
+    int32_t v20 = eff3_fx_add(v19, v9);
     int32_t v21 = eff3_fx_mul3su(v20, 1491308089L);
     int32_t v23 = -v8;
-    int32_t v24 = EFF3_FX_ADD(v23, v9);
+    int32_t v24 = eff3_fx_add(v23, v9);
     int32_t v25 = eff3_fx_mul4su(v24, 1291510690L);
     int32_t v27 = eff3_fx_mul1ss(v21, v21);
     int32_t v29 = eff3_fx_mul1ss(v25, v25);
-    int32_t v31 = EFF3_FX_ADD(v27, v29);
+    int32_t v31 = eff3_fx_add(v27, v29);
     int32_t v33 = eff3_fx_mul2su(v31, 1720285995L);
     int32_t v35 = -v33;
-    int32_t v38 = EFF3_FX_ADD(eff3_fx_asr6(v35), 763470873L);
+    int32_t v38 = eff3_fx_add(eff3_fx_asr6(v35), 763470873L);
     int32_t v39 = eff3_fx_mul0su(v31, v38);
-    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr2(v39), (-715827563L));
+    int32_t v41 = eff3_fx_add(eff3_fx_asr2(v39), (-715827563L));
     int32_t v42 = eff3_fx_mul0ss(v31, v41);
-    int32_t v44 = EFF3_FX_ADD(eff3_fx_asr1(v42), 536870912L);
+    int32_t v44 = eff3_fx_add(eff3_fx_asr1(v42), 536870912L);
     int32_t v46 = eff3_fx_mul0su(v31, 1528638670L);
-    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr4(v46), (-872527905L));
+    int32_t v49 = eff3_fx_add(eff3_fx_asr4(v46), (-872527905L));
     int32_t v50 = eff3_fx_mul0ss(v31, v49);
-    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr3(v50), 572661943L);
+    int32_t v52 = eff3_fx_add(eff3_fx_asr3(v50), 572661943L);
     int32_t v53 = eff3_fx_mul0su(v31, v52);
-    int32_t v55 = EFF3_FX_ADD(eff3_fx_asr1(v53), (-715827881L));
+    int32_t v55 = eff3_fx_add(eff3_fx_asr1(v53), (-715827881L));
     int32_t v56 = eff3_fx_mul0ss(v31, v55);
-    int32_t v58 = EFF3_FX_ADD(v56, 536870912L);
+    int32_t v58 = eff3_fx_add(v56, 536870912L);
     int32_t v59 = eff3_fx_mul3uu(v15, v44);
     int32_t v60 = eff3_fx_mul2su(v21, v59);
     out->x = eff3_fx_to_float(v60, -35);
@@ -1518,30 +1635,30 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     out->z = eff3_fx_to_float(v64, -34);
     int32_t v66 = eff3_fx_mul24_3su(v31, 1290214400L);
     int32_t v68 = -v66;
-    int32_t v71 = EFF3_FX_ADD(eff3_fx_asr6(v68), 763470873L);
+    int32_t v71 = eff3_fx_add(eff3_fx_asr6(v68), 763470873L);
     int32_t v72 = eff3_fx_mul24_0su(v31, v71);
-    int32_t v73 = EFF3_FX_ADD(eff3_fx_asr1(v72), (-715827563L));
+    int32_t v73 = eff3_fx_add(eff3_fx_asr1(v72), (-715827563L));
     int32_t v75 = eff3_fx_mul24_0su(v31, 1528638720L);
-    int32_t v78 = EFF3_FX_ADD(eff3_fx_asr4(v75), (-654395929L));
+    int32_t v78 = eff3_fx_add(eff3_fx_asr4(v75), (-654395929L));
     int32_t v79 = eff3_fx_mul24_0ss(v31, v78);
-    int32_t v81 = EFF3_FX_ADD(eff3_fx_asr2(v79), 572661943L);
+    int32_t v81 = eff3_fx_add(eff3_fx_asr2(v79), 572661943L);
     int32_t v82 = eff3_fx_mul24_0su(v31, v81);
-    int32_t v83 = EFF3_FX_ADD(v82, (-715827881L));
+    int32_t v83 = eff3_fx_add(v82, (-715827881L));
     int32_t v84 = eff3_fx_mul24_3us(v15, v73);
     int32_t v86 = eff3_fx_mul24_3us(v15, v83);
     int32_t v88 = eff3_fx_mul24_1su(v21, 1491308032L);
     int32_t v90 = -v88;
     int32_t v93 = eff3_fx_mul24_1uu(v44, 1431655680L);
     int32_t v95 = eff3_fx_mul24_2ss(v84, v90);
-    int32_t v97 = EFF3_FX_ADD(v93, v95);
+    int32_t v97 = eff3_fx_add(v93, v95);
     int32_t v98 = eff3_fx_mul24_0ss(v21, v97);
     int32_t v100 = eff3_fx_mul24_1uu(v59, 1491308032L);
     int32_t v102 = -v100;
-    int32_t v104 = EFF3_FX_ADD(eff3_fx_asr1(v98), v102);
+    int32_t v104 = eff3_fx_add(eff3_fx_asr1(v98), v102);
     int32_t v105 = eff3_fx_mul24_2ss(v25, v97);
     int32_t v107 = eff3_fx_mul24_0uu(v58, 1431655680L);
     int32_t v109 = eff3_fx_mul24_2ss(v86, v90);
-    int32_t v111 = EFF3_FX_ADD(v107, v109);
+    int32_t v111 = eff3_fx_add(v107, v109);
     int32_t v112 = eff3_fx_mul24_2ss(v2, v104);
     out->J[0][0] = eff3_fx_to_float(v112, -54);
     int32_t v113 = eff3_fx_mul24_2ss(v2, v105);
@@ -1550,32 +1667,32 @@ EFF3_NOINLINE static void eff3_kin(const int32_t dl[3], const int32_t ddl[3], ef
     out->J[2][0] = eff3_fx_to_float(v115, -55);
     int32_t v116 = eff3_fx_mul24_2su(v25, 1291510784L);
     int32_t v118 = -v116;
-    int32_t v123 = EFF3_FX_ADD(eff3_fx_asr1(v118), eff3_fx_asr1(v88));
+    int32_t v123 = eff3_fx_add(eff3_fx_asr1(v118), eff3_fx_asr1(v88));
     int32_t v125 = eff3_fx_mul24_2ss(v84, v123);
-    int32_t v127 = EFF3_FX_ADD(v93, v125);
+    int32_t v127 = eff3_fx_add(v93, v125);
     int32_t v128 = eff3_fx_mul24_0ss(v21, v127);
-    int32_t v131 = EFF3_FX_ADD(v128, v100);
+    int32_t v131 = eff3_fx_add(v128, v100);
     int32_t v132 = eff3_fx_mul24_0ss(v25, v127);
     int32_t v134 = eff3_fx_mul24_2uu(v59, 1291510784L);
     int32_t v136 = -v134;
-    int32_t v138 = EFF3_FX_ADD(eff3_fx_asr1(v132), eff3_fx_asr1(v136));
+    int32_t v138 = eff3_fx_add(eff3_fx_asr1(v132), eff3_fx_asr1(v136));
     int32_t v140 = eff3_fx_mul24_2ss(v86, v123);
-    int32_t v142 = EFF3_FX_ADD(v107, v140);
+    int32_t v142 = eff3_fx_add(v107, v140);
     int32_t v143 = eff3_fx_mul24_2su(v4, v131);
     out->J[0][1] = eff3_fx_to_float(v143, -55);
     int32_t v144 = eff3_fx_mul24_2ss(v4, v138);
     out->J[1][1] = eff3_fx_to_float(v144, -54);
     int32_t v145 = eff3_fx_mul24_2ss(v4, v142);
     out->J[2][1] = eff3_fx_to_float(v145, -55);
-    int32_t v150 = EFF3_FX_ADD(eff3_fx_asr1(v116), eff3_fx_asr1(v88));
+    int32_t v150 = eff3_fx_add(eff3_fx_asr1(v116), eff3_fx_asr1(v88));
     int32_t v152 = eff3_fx_mul24_2ss(v84, v150);
-    int32_t v154 = EFF3_FX_ADD(v93, v152);
+    int32_t v154 = eff3_fx_add(v93, v152);
     int32_t v155 = eff3_fx_mul24_0ss(v21, v154);
-    int32_t v158 = EFF3_FX_ADD(v155, v100);
+    int32_t v158 = eff3_fx_add(v155, v100);
     int32_t v159 = eff3_fx_mul24_0ss(v25, v154);
-    int32_t v162 = EFF3_FX_ADD(eff3_fx_asr1(v159), eff3_fx_asr1(v134));
+    int32_t v162 = eff3_fx_add(eff3_fx_asr1(v159), eff3_fx_asr1(v134));
     int32_t v164 = eff3_fx_mul24_2ss(v86, v150);
-    int32_t v166 = EFF3_FX_ADD(v107, v164);
+    int32_t v166 = eff3_fx_add(v107, v164);
     int32_t v167 = eff3_fx_mul24_2su(v6, v158);
     out->J[0][2] = eff3_fx_to_float(v167, -55);
     int32_t v168 = eff3_fx_mul24_2su(v6, v162);
@@ -1589,14 +1706,17 @@ int eff3_forward(const eff3_real p[3], eff3_tip *out)
     int32_t dl[3], ddl[3];
     int status = EFF3_OK, st;
     st = eff3_m0_fwd(p[0], &dl[0], &ddl[0]);
-    if (st > status)
+    if (st > status) {
         status = st;
+    }
     st = eff3_m0_fwd(p[1], &dl[1], &ddl[1]);
-    if (st > status)
+    if (st > status) {
         status = st;
+    }
     st = eff3_m0_fwd(p[2], &dl[2], &ddl[2]);
-    if (st > status)
+    if (st > status) {
         status = st;
+    }
     eff3_kin(dl, ddl, out);
     return status;
 }
@@ -1613,13 +1733,14 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
         int32_t v3 = t[2];
         int32_t v4 = eff3_fx_mul1ss(v1, v1);
         int32_t v5 = eff3_fx_mul1ss(v2, v2);
-        int32_t v6 = EFF3_FX_ADD(v4, v5);
+        int32_t v6 = eff3_fx_add(v4, v5);
         int32_t v7 = eff3_fx_mul1ss(v3, v3);
-        int32_t v8 = EFF3_FX_ADD(v6, v7);
+        int32_t v8 = eff3_fx_add(v6, v7);
         n2 = v8;
     }
-    if (n2 < 2246361LL)
+    if (n2 < 2246361L) {
         return 0;
+    }
     {
         int32_t v3 = t[2];
         int32_t v4 = n2;
@@ -1629,11 +1750,12 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
         inv = v6;
         int32_t v7 = eff3_fx_mul2su(v3, v6);
         int32_t v9 = -v7;
-        int32_t v10 = EFF3_FX_ADD(v9, 67108864L);
+        int32_t v10 = eff3_fx_add(v9, 67108864L);
         v = v10;
     }
-    if (v > 20600322LL)
+    if (v > 20600322L) {
         return 0;
+    }
     {
         int32_t v1 = t[0];
         int32_t v2 = t[1];
@@ -1641,33 +1763,33 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
         int32_t v5 = inv;
         int32_t v6 = v;
         int32_t v8 = eff3_fx_mul5su(v6, 1245488285L);
-        int32_t v11 = EFF3_FX_ADD(v8, 787386367L);
+        int32_t v11 = eff3_fx_add(v8, 787386367L);
         int32_t v12 = eff3_fx_mul4su(v6, v11);
-        int32_t v14 = EFF3_FX_ADD(v12, 494387117L);
+        int32_t v14 = eff3_fx_add(v12, 494387117L);
         int32_t v15 = eff3_fx_mul5su(v6, v14);
-        int32_t v17 = EFF3_FX_ADD(v15, 572532429L);
+        int32_t v17 = eff3_fx_add(v15, 572532429L);
         int32_t v18 = eff3_fx_mul5su(v6, v17);
-        int32_t v20 = EFF3_FX_ADD(v18, 715829609L);
+        int32_t v20 = eff3_fx_add(v18, 715829609L);
         int32_t v21 = eff3_fx_mul4su(v6, v20);
-        int32_t v23 = EFF3_FX_ADD(v21, 536870910L);
+        int32_t v23 = eff3_fx_add(v21, 536870910L);
         int32_t v24 = eff3_fx_mul3uu(v4, v23);
         int32_t v25 = eff3_fx_mul2uu(v5, v23);
         int32_t v27 = eff3_fx_mul3su(v1, v25);
         int32_t v29 = eff3_fx_mul3su(v2, v25);
-        int32_t v32 = EFF3_FX_ADD(v24, (-96636764L));
+        int32_t v32 = eff3_fx_add(v24, (-96636764L));
         int32_t v33 = eff3_fx_mul1su(v27, 2061584302L);
         int32_t v35 = -v33;
-        int32_t v38 = EFF3_FX_ADD(v32, eff3_fx_asr1(v35));
+        int32_t v38 = eff3_fx_add(v32, eff3_fx_asr1(v35));
         dls[0] = eff3_fx_asr1(v38);
-        int32_t v39 = EFF3_FX_ADD(v24, (-96636764L));
+        int32_t v39 = eff3_fx_add(v24, (-96636764L));
         int32_t v40 = eff3_fx_mul1su(v29, 1785384378L);
         int32_t v42 = -v40;
-        int32_t v45 = EFF3_FX_ADD(v39, eff3_fx_asr1(v42));
-        int32_t v48 = EFF3_FX_ADD(eff3_fx_asr1(v45), eff3_fx_asr3(v33));
+        int32_t v45 = eff3_fx_add(v39, eff3_fx_asr1(v42));
+        int32_t v48 = eff3_fx_add(eff3_fx_asr1(v45), eff3_fx_asr3(v33));
         dls[1] = v48;
-        int32_t v49 = EFF3_FX_ADD(v24, (-96636764L));
-        int32_t v52 = EFF3_FX_ADD(v49, eff3_fx_asr1(v40));
-        int32_t v55 = EFF3_FX_ADD(eff3_fx_asr1(v52), eff3_fx_asr3(v33));
+        int32_t v49 = eff3_fx_add(v24, (-96636764L));
+        int32_t v52 = eff3_fx_add(v49, eff3_fx_asr1(v40));
+        int32_t v55 = eff3_fx_add(eff3_fx_asr1(v52), eff3_fx_asr3(v33));
         dls[2] = v55;
     }
     return 1;
@@ -1682,18 +1804,23 @@ static int eff3_arc(const int32_t t[3], int32_t dls[3])
  * until the largest has 24 bits or more, then squared */
 static eff3_real eff3_norm2(int32_t x, int32_t y, int32_t z, int e)
 {
-    uint32_t m = (uint32_t)(x < 0 ? -x : x) | (uint32_t)(y < 0 ? -y : y) | (uint32_t)(z < 0 ? -z : z);
-    if (m == 0)
+    uint32_t ux = (x < 0) ? (0u - (uint32_t)x) : (uint32_t)x;
+    uint32_t uy = (y < 0) ? (0u - (uint32_t)y) : (uint32_t)y;
+    uint32_t uz = (z < 0) ? (0u - (uint32_t)z) : (uint32_t)z;
+    uint32_t m = ux | uy | uz;
+    if (m == 0u) {
         return 0.0f;
+    }
     while (m < 0x00800000UL) {
         m <<= 8;
-        x = EFF3_FX_SHL(x, 8);
-        y = EFF3_FX_SHL(y, 8);
-        z = EFF3_FX_SHL(z, 8);
+        x = eff3_fx_shl8(x);
+        y = eff3_fx_shl8(y);
+        z = eff3_fx_shl8(z);
         e -= 16;
     }
     /* each square < 2^62 / 2^32 = 2^30: halved, their sum fits */
-    return eff3_fx_to_float(EFF3_FX_ADD(EFF3_FX_ADD(eff3_fx_mul0ss(x, x) >> 1, eff3_fx_mul0ss(y, y) >> 1), eff3_fx_mul0ss(z, z) >> 1), e + 1);
+    return eff3_fx_to_float(eff3_fx_add(eff3_fx_add(eff3_fx_asr1(eff3_fx_mul0ss(x, x)), eff3_fx_asr1(eff3_fx_mul0ss(y, y))),
+                                 eff3_fx_asr1(eff3_fx_mul0ss(z, z))), e + 1);
 }
 
 /* the tip at dl and its residual against t: |tip - t|^2 (float), the raws ngrad needs */
@@ -1706,40 +1833,40 @@ EFF3_NOINLINE static eff3_real eff3_ntip(const int32_t dl[3], const int32_t t[3]
     int32_t v4 = t[0];
     int32_t v5 = t[1];
     int32_t v6 = t[2];
-    int32_t v8 = EFF3_FX_ADD(eff3_fx_asr1(v1), eff3_fx_asr1(v2));
-    int32_t v9 = EFF3_FX_ADD(v8, eff3_fx_asr1(v3));
+    int32_t v8 = eff3_fx_add(eff3_fx_asr1(v1), eff3_fx_asr1(v2));
+    int32_t v9 = eff3_fx_add(v8, eff3_fx_asr1(v3));
     int32_t v10 = eff3_fx_mul24_0su(v9, 1431655680L);
-    int32_t v12 = EFF3_FX_ADD(eff3_fx_asr1(v10), 773094113L);
+    int32_t v12 = eff3_fx_add(eff3_fx_asr1(v10), 773094113L);
     aux[0] = v12;
     int32_t v14 = -v1;
-    int32_t v16 = EFF3_FX_ADD(v14, eff3_fx_asr1(v2));
-    int32_t v17 = EFF3_FX_ADD(v16, eff3_fx_asr1(v3));
+    int32_t v16 = eff3_fx_add(v14, eff3_fx_asr1(v2));
+    int32_t v17 = eff3_fx_add(v16, eff3_fx_asr1(v3));
     int32_t v18 = eff3_fx_mul24_2su(v17, 1491308032L);
     aux[1] = v18;
     int32_t v20 = -v2;
-    int32_t v21 = EFF3_FX_ADD(v20, v3);
+    int32_t v21 = eff3_fx_add(v20, v3);
     int32_t v22 = eff3_fx_mul24_2su(v21, 1291510784L);
     aux[2] = v22;
     int32_t v24 = eff3_fx_mul24_1ss(v18, v18);
     int32_t v26 = eff3_fx_mul24_1ss(v22, v22);
-    int32_t v28 = EFF3_FX_ADD(v24, v26);
+    int32_t v28 = eff3_fx_add(v24, v26);
     aux[3] = v28;
     int32_t v30 = eff3_fx_mul24_2su(v28, 1720285952L);
     int32_t v32 = -v30;
-    int32_t v35 = EFF3_FX_ADD(eff3_fx_asr6(v32), 763470873L);
+    int32_t v35 = eff3_fx_add(eff3_fx_asr6(v32), 763470873L);
     int32_t v36 = eff3_fx_mul24_0su(v28, v35);
-    int32_t v38 = EFF3_FX_ADD(eff3_fx_asr2(v36), (-715827563L));
+    int32_t v38 = eff3_fx_add(eff3_fx_asr2(v36), (-715827563L));
     int32_t v39 = eff3_fx_mul24_0ss(v28, v38);
-    int32_t v41 = EFF3_FX_ADD(eff3_fx_asr1(v39), 536870912L);
+    int32_t v41 = eff3_fx_add(eff3_fx_asr1(v39), 536870912L);
     aux[4] = v41;
     int32_t v43 = eff3_fx_mul24_0su(v28, 1528638720L);
-    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr4(v43), (-872527905L));
+    int32_t v46 = eff3_fx_add(eff3_fx_asr4(v43), (-872527905L));
     int32_t v47 = eff3_fx_mul24_0ss(v28, v46);
-    int32_t v49 = EFF3_FX_ADD(eff3_fx_asr3(v47), 572661943L);
+    int32_t v49 = eff3_fx_add(eff3_fx_asr3(v47), 572661943L);
     int32_t v50 = eff3_fx_mul24_0su(v28, v49);
-    int32_t v52 = EFF3_FX_ADD(eff3_fx_asr1(v50), (-715827881L));
+    int32_t v52 = eff3_fx_add(eff3_fx_asr1(v50), (-715827881L));
     int32_t v53 = eff3_fx_mul24_0ss(v28, v52);
-    int32_t v55 = EFF3_FX_ADD(v53, 536870912L);
+    int32_t v55 = eff3_fx_add(v53, 536870912L);
     aux[5] = v55;
     int32_t v56 = eff3_fx_mul24_3uu(v12, v41);
     aux[6] = v56;
@@ -1747,15 +1874,15 @@ EFF3_NOINLINE static eff3_real eff3_ntip(const int32_t dl[3], const int32_t t[3]
     int32_t v59 = eff3_fx_mul24_0su(v22, v56);
     int32_t v61 = eff3_fx_mul24_1uu(v12, v55);
     int32_t v62 = -v4;
-    int32_t v63 = EFF3_FX_ADD(eff3_fx_asr1(v57), v62);
+    int32_t v63 = eff3_fx_add(eff3_fx_asr1(v57), v62);
     aux[7] = v63;
     fx = v63;
     int32_t v64 = -v5;
-    int32_t v65 = EFF3_FX_ADD(eff3_fx_asr1(v59), v64);
+    int32_t v65 = eff3_fx_add(eff3_fx_asr1(v59), v64);
     aux[8] = v65;
     fy = v65;
     int32_t v66 = -v6;
-    int32_t v67 = EFF3_FX_ADD(v61, v66);
+    int32_t v67 = eff3_fx_add(v61, v66);
     aux[9] = v67;
     fz = v67;
     return eff3_norm2(fx, fy, fz, -32);
@@ -1775,50 +1902,50 @@ EFF3_NOINLINE static void eff3_ngrad(const int32_t aux[EFF3_NAUX], int32_t g[3],
     int32_t v10 = aux[9];
     int32_t v12 = eff3_fx_mul24_3su(v4, 1290214400L);
     int32_t v14 = -v12;
-    int32_t v17 = EFF3_FX_ADD(eff3_fx_asr6(v14), 763470873L);
+    int32_t v17 = eff3_fx_add(eff3_fx_asr6(v14), 763470873L);
     int32_t v18 = eff3_fx_mul24_0su(v4, v17);
-    int32_t v20 = EFF3_FX_ADD(eff3_fx_asr1(v18), (-715827563L));
+    int32_t v20 = eff3_fx_add(eff3_fx_asr1(v18), (-715827563L));
     mid[0] = v20;
     int32_t v22 = eff3_fx_mul24_0su(v4, 1528638720L);
-    int32_t v25 = EFF3_FX_ADD(eff3_fx_asr4(v22), (-654395929L));
+    int32_t v25 = eff3_fx_add(eff3_fx_asr4(v22), (-654395929L));
     int32_t v26 = eff3_fx_mul24_0ss(v4, v25);
-    int32_t v28 = EFF3_FX_ADD(eff3_fx_asr2(v26), 572661943L);
+    int32_t v28 = eff3_fx_add(eff3_fx_asr2(v26), 572661943L);
     int32_t v29 = eff3_fx_mul24_0su(v4, v28);
-    int32_t v31 = EFF3_FX_ADD(v29, (-715827881L));
+    int32_t v31 = eff3_fx_add(v29, (-715827881L));
     mid[1] = v31;
     int32_t v32 = eff3_fx_mul24_1ss(v2, v8);
     int32_t v33 = eff3_fx_mul24_1ss(v3, v9);
-    int32_t v34 = EFF3_FX_ADD(v32, v33);
+    int32_t v34 = eff3_fx_add(v32, v33);
     mid[2] = v34;
     int32_t v35 = eff3_fx_mul24_1ss(v20, v34);
     int32_t v36 = eff3_fx_mul24_2ss(v10, v31);
-    int32_t v37 = EFF3_FX_ADD(v35, v36);
+    int32_t v37 = eff3_fx_add(v35, v36);
     mid[3] = v37;
     int32_t v39 = eff3_fx_mul24_2us(v5, v34);
     int32_t v40 = eff3_fx_mul24_2us(v6, v10);
-    int32_t v41 = EFF3_FX_ADD(v39, v40);
+    int32_t v41 = eff3_fx_add(v39, v40);
     int32_t v42 = eff3_fx_mul24_3us(v5, v8);
     mid[4] = v42;
     int32_t v43 = eff3_fx_mul24_3us(v5, v9);
     mid[5] = v43;
     int32_t v44 = eff3_fx_mul24_1ss(v2, v37);
-    int32_t v46 = EFF3_FX_ADD(eff3_fx_asr1(v42), v44);
+    int32_t v46 = eff3_fx_add(eff3_fx_asr1(v42), v44);
     int32_t v47 = eff3_fx_mul24_2us(v1, v46);
     int32_t v48 = eff3_fx_mul24_1ss(v3, v37);
-    int32_t v50 = EFF3_FX_ADD(eff3_fx_asr1(v43), v48);
+    int32_t v50 = eff3_fx_add(eff3_fx_asr1(v43), v48);
     int32_t v51 = eff3_fx_mul24_3us(v1, v50);
     int32_t v52 = eff3_fx_mul24_0su(v41, 1431655680L);
     int32_t v54 = eff3_fx_mul24_2su(v47, 1491308032L);
     int32_t v56 = -v54;
     int32_t v58 = eff3_fx_mul24_1su(v51, 1291510784L);
     int32_t v60 = -v58;
-    int32_t v62 = EFF3_FX_ADD(eff3_fx_asr1(v52), v56);
+    int32_t v62 = eff3_fx_add(eff3_fx_asr1(v52), v56);
     g[0] = eff3_fx_asr1(v62);
-    int32_t v65 = EFF3_FX_ADD(v52, v54);
-    int32_t v67 = EFF3_FX_ADD(eff3_fx_asr2(v65), eff3_fx_asr1(v60));
+    int32_t v65 = eff3_fx_add(v52, v54);
+    int32_t v67 = eff3_fx_add(eff3_fx_asr2(v65), eff3_fx_asr1(v60));
     g[1] = v67;
-    int32_t v71 = EFF3_FX_ADD(v52, v54);
-    int32_t v74 = EFF3_FX_ADD(eff3_fx_asr2(v71), eff3_fx_asr1(v58));
+    int32_t v71 = eff3_fx_add(v52, v54);
+    int32_t v74 = eff3_fx_add(eff3_fx_asr2(v71), eff3_fx_asr1(v58));
     g[2] = v74;
 }
 
@@ -1842,61 +1969,61 @@ EFF3_NOINLINE static void eff3_nhess(const int32_t aux[EFF3_NAUX], const int32_t
     int32_t v16 = mid[5];
     int32_t v19 = eff3_fx_mul16_3(v4, 1290207232L);
     int32_t v21 = -v19;
-    int32_t v24 = EFF3_FX_ADD(eff3_fx_asr5(v21), 763470873L);
+    int32_t v24 = eff3_fx_add(eff3_fx_asr5(v21), 763470873L);
     int32_t v26 = eff3_fx_mul16(v4, 1146486784L);
-    int32_t v29 = EFF3_FX_ADD(eff3_fx_asr3(v26), (-654395929L));
+    int32_t v29 = eff3_fx_add(eff3_fx_asr3(v26), (-654395929L));
     int32_t v30 = eff3_fx_mul16(v4, v29);
-    int32_t v32 = EFF3_FX_ADD(eff3_fx_asr1(v30), 572661943L);
+    int32_t v32 = eff3_fx_add(eff3_fx_asr1(v30), 572661943L);
     int32_t v33 = eff3_fx_mul16_3(v5, v5);
     int32_t v34 = eff3_fx_mul16_3(v5, v11);
     int32_t v35 = eff3_fx_mul16_1(v4, v33);
     int32_t v36 = eff3_fx_mul16_3(v6, v6);
-    int32_t v37 = EFF3_FX_ADD(v35, v36);
+    int32_t v37 = eff3_fx_add(v35, v36);
     int32_t v38 = eff3_fx_mul16(v4, v34);
     int32_t v40 = eff3_fx_mul16_3(v6, v12);
-    int32_t v42 = EFF3_FX_ADD(v33, v38);
-    int32_t v43 = EFF3_FX_ADD(v42, v40);
+    int32_t v42 = eff3_fx_add(v33, v38);
+    int32_t v43 = eff3_fx_add(v42, v40);
     int32_t v44 = eff3_fx_mul16_3(v11, v11);
     int32_t v45 = eff3_fx_mul16(v4, v44);
     int32_t v46 = eff3_fx_mul16_3(v12, v12);
-    int32_t v47 = EFF3_FX_ADD(v34, eff3_fx_asr1(v45));
-    int32_t v48 = EFF3_FX_ADD(v47, v46);
+    int32_t v47 = eff3_fx_add(v34, eff3_fx_asr1(v45));
+    int32_t v48 = eff3_fx_add(v47, v46);
     int32_t v49 = eff3_fx_mul16(v13, v24);
     int32_t v50 = eff3_fx_mul16_2(v10, v32);
-    int32_t v51 = EFF3_FX_ADD(v49, v50);
+    int32_t v51 = eff3_fx_add(v49, v50);
     int32_t v52 = eff3_fx_mul16_2(v1, v14);
     int32_t v54 = eff3_fx_mul16_2(v1, v1);
     int32_t v55 = eff3_fx_mul16(v33, v54);
-    int32_t v56 = EFF3_FX_ADD(v55, v52);
+    int32_t v56 = eff3_fx_add(v55, v52);
     int32_t v57 = eff3_fx_mul16(v1, v48);
-    int32_t v58 = EFF3_FX_ADD(v57, v51);
+    int32_t v58 = eff3_fx_add(v57, v51);
     int32_t v59 = eff3_fx_mul16_3(v1, v58);
     int32_t v61 = eff3_fx_mul16_3(v1, v11);
     int32_t v63 = eff3_fx_mul16(v1, v43);
-    int32_t v64 = EFF3_FX_ADD(v63, v14);
+    int32_t v64 = eff3_fx_add(v63, v14);
     int32_t v65 = eff3_fx_mul16_1(v2, v64);
-    int32_t v66 = EFF3_FX_ADD(v65, eff3_fx_asr1(v15));
+    int32_t v66 = eff3_fx_add(v65, eff3_fx_asr1(v15));
     int32_t v67 = eff3_fx_mul16_1(v3, v64);
-    int32_t v68 = EFF3_FX_ADD(v67, eff3_fx_asr1(v16));
+    int32_t v68 = eff3_fx_add(v67, eff3_fx_asr1(v16));
     int32_t v69 = eff3_fx_mul16_2(v2, v2);
     int32_t v70 = eff3_fx_mul16_3(v3, v3);
     int32_t v71 = eff3_fx_mul16_2(v2, v3);
     int32_t v72 = eff3_fx_mul16(v59, v69);
     int32_t v74 = eff3_fx_mul16_2(v2, v8);
     int32_t v75 = eff3_fx_mul16(v61, v74);
-    int32_t v78 = EFF3_FX_ADD(v56, eff3_fx_asr1(v72));
-    int32_t v79 = EFF3_FX_ADD(v78, v75);
+    int32_t v78 = eff3_fx_add(v56, eff3_fx_asr1(v72));
+    int32_t v79 = eff3_fx_add(v78, v75);
     int32_t v80 = eff3_fx_mul16(v59, v70);
     int32_t v82 = eff3_fx_mul16_2(v3, v9);
     int32_t v83 = eff3_fx_mul16(v61, v82);
-    int32_t v86 = EFF3_FX_ADD(v56, eff3_fx_asr2(v80));
-    int32_t v87 = EFF3_FX_ADD(v86, v83);
+    int32_t v86 = eff3_fx_add(v56, eff3_fx_asr2(v80));
+    int32_t v87 = eff3_fx_add(v86, v83);
     int32_t v88 = eff3_fx_mul16_1(v59, v71);
     int32_t v90 = eff3_fx_mul16_1(v2, v9);
     int32_t v91 = eff3_fx_mul16_1(v3, v8);
-    int32_t v92 = EFF3_FX_ADD(v90, v91);
+    int32_t v92 = eff3_fx_add(v90, v91);
     int32_t v93 = eff3_fx_mul16_2(v61, v92);
-    int32_t v95 = EFF3_FX_ADD(v88, v93);
+    int32_t v95 = eff3_fx_add(v88, v93);
     int32_t v96 = eff3_fx_mul16(v37, 1908867072L);
     int32_t v98 = eff3_fx_mul16_1(v66, 1988427776L);
     int32_t v100 = -v98;
@@ -1905,37 +2032,37 @@ EFF3_NOINLINE static void eff3_nhess(const int32_t aux[EFF3_NAUX], const int32_t
     int32_t v106 = eff3_fx_mul16_1(v79, 2071265280L);
     int32_t v108 = eff3_fx_mul16_1(v95, 1793785856L);
     int32_t v110 = eff3_fx_mul16_1(v87, 1553465344L);
-    int32_t v113 = EFF3_FX_ADD(eff3_fx_asr5(v96), v100);
-    int32_t v114 = EFF3_FX_ADD(eff3_fx_asr2(v113), v106);
+    int32_t v113 = eff3_fx_add(eff3_fx_asr5(v96), v100);
+    int32_t v114 = eff3_fx_add(eff3_fx_asr2(v113), v106);
     h[0] = eff3_fx_asr1(v114);
-    int32_t v116 = EFF3_FX_ADD(eff3_fx_asr3(v96), v100);
-    int32_t v118 = EFF3_FX_ADD(eff3_fx_asr1(v116), v104);
+    int32_t v116 = eff3_fx_add(eff3_fx_asr3(v96), v100);
+    int32_t v118 = eff3_fx_add(eff3_fx_asr1(v116), v104);
     int32_t v119 = -v106;
-    int32_t v121 = EFF3_FX_ADD(eff3_fx_asr2(v118), v119);
-    int32_t v123 = EFF3_FX_ADD(eff3_fx_asr1(v121), eff3_fx_asr2(v108));
+    int32_t v121 = eff3_fx_add(eff3_fx_asr2(v118), v119);
+    int32_t v123 = eff3_fx_add(eff3_fx_asr1(v121), eff3_fx_asr2(v108));
     h[1] = eff3_fx_asr1(v123);
-    int32_t v126 = EFF3_FX_ADD(eff3_fx_asr3(v96), v100);
-    int32_t v129 = EFF3_FX_ADD(eff3_fx_asr1(v126), v102);
-    int32_t v131 = EFF3_FX_ADD(eff3_fx_asr2(v129), v119);
+    int32_t v126 = eff3_fx_add(eff3_fx_asr3(v96), v100);
+    int32_t v129 = eff3_fx_add(eff3_fx_asr1(v126), v102);
+    int32_t v131 = eff3_fx_add(eff3_fx_asr2(v129), v119);
     int32_t v133 = -v108;
-    int32_t v135 = EFF3_FX_ADD(eff3_fx_asr1(v131), eff3_fx_asr2(v133));
+    int32_t v135 = eff3_fx_add(eff3_fx_asr1(v131), eff3_fx_asr2(v133));
     h[2] = eff3_fx_asr1(v135);
-    int32_t v140 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
-    int32_t v142 = EFF3_FX_ADD(eff3_fx_asr1(v140), v104);
-    int32_t v143 = EFF3_FX_ADD(eff3_fx_asr1(v142), eff3_fx_asr1(v106));
-    int32_t v146 = EFF3_FX_ADD(eff3_fx_asr1(v143), eff3_fx_asr2(v133));
-    int32_t v148 = EFF3_FX_ADD(eff3_fx_asr1(v146), eff3_fx_asr1(v110));
+    int32_t v140 = eff3_fx_add(eff3_fx_asr4(v96), v98);
+    int32_t v142 = eff3_fx_add(eff3_fx_asr1(v140), v104);
+    int32_t v143 = eff3_fx_add(eff3_fx_asr1(v142), eff3_fx_asr1(v106));
+    int32_t v146 = eff3_fx_add(eff3_fx_asr1(v143), eff3_fx_asr2(v133));
+    int32_t v148 = eff3_fx_add(eff3_fx_asr1(v146), eff3_fx_asr1(v110));
     h[3] = v148;
-    int32_t v153 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
-    int32_t v154 = EFF3_FX_ADD(eff3_fx_asr2(v153), eff3_fx_asr1(v106));
+    int32_t v153 = eff3_fx_add(eff3_fx_asr4(v96), v98);
+    int32_t v154 = eff3_fx_add(eff3_fx_asr2(v153), eff3_fx_asr1(v106));
     int32_t v156 = -v110;
-    int32_t v158 = EFF3_FX_ADD(eff3_fx_asr1(v154), v156);
+    int32_t v158 = eff3_fx_add(eff3_fx_asr1(v154), v156);
     h[4] = eff3_fx_asr1(v158);
-    int32_t v163 = EFF3_FX_ADD(eff3_fx_asr4(v96), v98);
-    int32_t v166 = EFF3_FX_ADD(eff3_fx_asr1(v163), v102);
-    int32_t v167 = EFF3_FX_ADD(eff3_fx_asr1(v166), eff3_fx_asr1(v106));
-    int32_t v169 = EFF3_FX_ADD(eff3_fx_asr1(v167), eff3_fx_asr2(v108));
-    int32_t v171 = EFF3_FX_ADD(eff3_fx_asr1(v169), eff3_fx_asr1(v110));
+    int32_t v163 = eff3_fx_add(eff3_fx_asr4(v96), v98);
+    int32_t v166 = eff3_fx_add(eff3_fx_asr1(v163), v102);
+    int32_t v167 = eff3_fx_add(eff3_fx_asr1(v166), eff3_fx_asr1(v106));
+    int32_t v169 = eff3_fx_add(eff3_fx_asr1(v167), eff3_fx_asr2(v108));
+    int32_t v171 = eff3_fx_add(eff3_fx_asr1(v169), eff3_fx_asr1(v110));
     h[5] = v171;
 }
 
@@ -1956,7 +2083,7 @@ static int32_t eff3_dl_of_dls(int32_t v, int j)
     static const int32_t lo[3] EFF3_FLASH = { (-19069259L), (-19069259L), (-19069259L) };
     static const int32_t hi[3] EFF3_FLASH = { 9534901L, 9534901L, 9534901L };
     v = eff3_clampi(v, EFF3_RD32(lo[j]), EFF3_RD32(hi[j]));
-    return EFF3_FX_SHL(v, 6);
+    return eff3_fx_lsl(v, 6u);
 }
 
 /* A Newton step (float, m) as a raw at the box's exponent, limited to the MPAM's span (compared as
@@ -1965,13 +2092,13 @@ static int32_t eff3_step(eff3_real d, int j)
 {
     static const int32_t span_bits[3] EFF3_FLASH = { 1007779072L, 1007779072L, 1007779072L };
     static const int32_t span_raw[3] EFF3_FLASH = { 610222080L, 610222080L, 610222080L };
-    uint32_t b;
-    memcpy(&b, &d, sizeof b);
-    if ((b & 0x7fffffffUL) > (uint32_t)EFF3_RD32(span_bits[j])) {  /* also NaN */
+    eff3_fx_bits b;
+    b.f = d;
+    if ((b.u & 0x7fffffffu) > (uint32_t)EFF3_RD32(span_bits[j])) {  /* also NaN */
         int32_t r = EFF3_RD32(span_raw[j]);
-        return (b & 0x80000000UL) ? -r : r;
+        return ((b.u & 0x80000000u) != 0u) ? -r : r;
     }
-    return eff3_fx_from_float(d, -36);
+    return eff3_fx_from_float(d, EFF3_INV_E_DL);
 }
 
 /* One projected Newton step from dl: the free set from the gradient g (a bound whose gradient
@@ -1992,25 +2119,29 @@ static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32
     fr[1] = !((dl[1] <= (-610210514L) && g[1] > 0) || (dl[1] >= 11560L && g[1] < 0));
     fr[2] = !((dl[2] <= (-610210514L) && g[2] > 0) || (dl[2] >= 11560L && g[2] < 0));
     nf = fr[0] + fr[1] + fr[2];
-    if (nf == 0)
+    if (nf == 0) {
         return 0;  /* a corner or a face, every gradient outwards: optimal */
+    }
     if (nf == 3) {
         for (j = 0; j < 3; ++j) {  /* keep the bound variable of the smallest gradient */
             int32_t gj = g[j] < 0 ? -g[j] : g[j];
-            if ((dl[j] <= eff3_lo(j) || dl[j] >= eff3_hi(j)) && (a < 0 || gj < (g[a] < 0 ? -g[a] : g[a])))
+            if ((dl[j] <= eff3_lo(j) || dl[j] >= eff3_hi(j)) && (a < 0 || gj < (g[a] < 0 ? -g[a] : g[a]))) {
                 a = j;
+            }
         }
-        if (a >= 0)
+        if (a >= 0) {
             fr[a] = 0;
+        }
         a = -1;
     }
     for (j = 0; j < 3; ++j) {
         step[j] = 0;
-        if (fr[j]) {
-            if (a < 0)
+        if (fr[j] != 0) {
+            if (a < 0) {
                 a = j;
-            else
+            } else {
                 b = j;
+            }
         }
     }
     haa = h[EFF3_RD8(hi_[a][a])];
@@ -2020,28 +2151,32 @@ static int eff3_newton_step(const int32_t dl[3], const int32_t g[3], const int32
             dg = ga - eff3_fx_to_float(gpj, -29);
             sa = eff3_fx_to_float(spj, -36);
         }
-        if ((dg > 0.0f && sa > 0.0f) || (dg < 0.0f && sa < 0.0f))
+        if ((dg > 0.0f && sa > 0.0f) || (dg < 0.0f && sa < 0.0f)) {
             da = -ga * sa / dg;
-        else
+        } else {
             da = -ga / eff3_fx_to_float(haa > 0 ? haa : (haa < 0 ? -haa : 1), -23);
+        }
     } else {
         /* 2 x 2: determinant and numerators in fixed point, one division */
         int32_t hbb = h[EFF3_RD8(hi_[b][b])], hab = h[EFF3_RD8(hi_[a][b])];
-        int32_t det = EFF3_FX_ADD(eff3_fx_mul16(haa, hbb) >> 1, -(eff3_fx_mul16(hab, hab) >> 1));
+        int32_t det = eff3_fx_add(eff3_fx_asr1(eff3_fx_mul16(haa, hbb)), -eff3_fx_asr1(eff3_fx_mul16(hab, hab)));
         if (haa > 0 && det > 0) {
             eff3_real r = 1.0f / eff3_fx_to_float(det, -13);
             /* the gradient shrinks as the iteration converges: its products keep 32 bits */
-            da = eff3_fx_to_float(EFF3_FX_ADD(eff3_fx_mul0ss(g[b], hab) >> 1, -(eff3_fx_mul0ss(g[a], hbb) >> 1)), -19) * r;
-            db = eff3_fx_to_float(EFF3_FX_ADD(eff3_fx_mul0ss(g[a], hab) >> 1, -(eff3_fx_mul0ss(g[b], haa) >> 1)), -19) * r;
+            da = eff3_fx_to_float(eff3_fx_add(eff3_fx_asr1(eff3_fx_mul0ss(g[b], hab)), -eff3_fx_asr1(eff3_fx_mul0ss(g[a], hbb))),
+                                 -19) * r;
+            db = eff3_fx_to_float(eff3_fx_add(eff3_fx_asr1(eff3_fx_mul0ss(g[a], hab)), -eff3_fx_asr1(eff3_fx_mul0ss(g[b], haa))),
+                                 -19) * r;
         } else {  /* not positive definite: the diagonal */
             da = -eff3_fx_to_float(g[a], -29) / eff3_fx_to_float(haa > 0 ? haa : (haa < 0 ? -haa : 1), -23);
             db = -eff3_fx_to_float(g[b], -29) / eff3_fx_to_float(hbb > 0 ? hbb : (hbb < 0 ? -hbb : 1), -23);
         }
     }
     step[a] = eff3_step(da, a);
-    if (b >= 0)
+    if (b >= 0) {
         step[b] = eff3_step(db, b);
-    return (step[0] | step[1] | step[2]) != 0;
+    }
+    return (((uint32_t)step[0] | (uint32_t)step[1] | (uint32_t)step[2]) != 0u) ? 1 : 0;
 }
 
 /* The step scaled for the next trial after a rejected one: the minimum of the parabola through f,
@@ -2052,24 +2187,26 @@ static void eff3_shorten(const int32_t dl[3], const int32_t trial[3], const int3
 {
     int32_t q = 0;
     eff3_real d0, den;
-    int sh = 1, j;
+    uint8_t sh = 1u;
+    int j;
     step[0] = trial[0] - dl[0];
-    q = EFF3_FX_ADD(q, eff3_fx_mul0ss(g[0], step[0]) >> 2);
+    q = eff3_fx_add(q, eff3_fx_asr2(eff3_fx_mul0ss(g[0], step[0])));
     step[1] = trial[1] - dl[1];
-    q = EFF3_FX_ADD(q, eff3_fx_mul0ss(g[1], step[1]) >> 2);
+    q = eff3_fx_add(q, eff3_fx_asr2(eff3_fx_mul0ss(g[1], step[1])));
     step[2] = trial[2] - dl[2];
-    q = EFF3_FX_ADD(q, eff3_fx_mul0ss(g[2], step[2]) >> 2);
+    q = eff3_fx_add(q, eff3_fx_asr2(eff3_fx_mul0ss(g[2], step[2])));
     d0 = eff3_fx_to_float(q, -30);  /* g is half the gradient of f */
     den = 2.0f * (ft - f - d0);
     if (d0 < 0.0f && den > 0.0f) {
         eff3_real lam = -d0 / den;
-        while (sh < 4 && lam < 0.375f) {
+        while (sh < 4u && lam < 0.375f) {
             lam *= 2.0f;
             ++sh;
         }
     }
-    for (j = 0; j < 3; ++j)
-        step[j] >>= sh;  /* arithmetic (gcc): towards -inf, the clamp keeps it in the box */
+    for (j = 0; j < 3; ++j) {
+        step[j] = eff3_fx_sra(step[j], sh);  /* towards -inf: the clamp keeps it in the box */
+    }
 }
 
 #define EFF3_TRIAL(dl, step, trial) do { \
@@ -2087,111 +2224,119 @@ static void eff3_nearest(const int32_t t[3], const int32_t *dls, int32_t dl[3])
     int32_t auxa[EFF3_NAUX], auxb[EFF3_NAUX], *aux = auxa, *auxt = auxb;
     int32_t trial[3], step[3], g[3], h[6], mid[6], d2[8];
     eff3_real f, ft;
-    int j, k, evals = 0, kb = 0, sj = -1, fresh;
+    int j, k, evals = 0, kb = 0, sj = -1;
     int32_t gpj = 0, spj = 0;
-    if (dls) {
-        for (j = 0; j < 3; ++j)
+    if (dls != NULL) {
+        for (j = 0; j < 3; ++j) {
             dl[j] = eff3_clampi(eff3_dl_of_dls(dls[j], j), eff3_lo(j), eff3_hi(j));
+        }
     } else {
         {
             int32_t v1 = t[0];
             int32_t v2 = t[1];
             int32_t v3 = t[2];
-            int32_t v5 = EFF3_FX_ADD(v1, 0L);
-            int32_t v7 = EFF3_FX_ADD(v2, 0L);
-            int32_t v9 = EFF3_FX_ADD(v3, (-155135371L));
+            int32_t v5 = eff3_fx_add(v1, 0L);
+            int32_t v7 = eff3_fx_add(v2, 0L);
+            int32_t v9 = eff3_fx_add(v3, (-155135371L));
             int32_t v10 = eff3_fx_mul16_1(v5, v5);
             int32_t v11 = eff3_fx_mul16_1(v7, v7);
-            int32_t v12 = EFF3_FX_ADD(v10, v11);
+            int32_t v12 = eff3_fx_add(v10, v11);
             int32_t v13 = eff3_fx_mul16_1(v9, v9);
-            int32_t v14 = EFF3_FX_ADD(v12, v13);
+            int32_t v14 = eff3_fx_add(v12, v13);
             d2[0] = v14;
-            int32_t v16 = EFF3_FX_ADD(v1, 62874714L);
-            int32_t v18 = EFF3_FX_ADD(v2, 0L);
-            int32_t v20 = EFF3_FX_ADD(v3, (-150954117L));
+            int32_t v16 = eff3_fx_add(v1, 62874714L);
+            int32_t v18 = eff3_fx_add(v2, 0L);
+            int32_t v20 = eff3_fx_add(v3, (-150954117L));
             int32_t v21 = eff3_fx_mul16_1(v16, v16);
             int32_t v22 = eff3_fx_mul16_1(v18, v18);
-            int32_t v23 = EFF3_FX_ADD(v21, v22);
+            int32_t v23 = eff3_fx_add(v21, v22);
             int32_t v24 = eff3_fx_mul16_1(v20, v20);
-            int32_t v25 = EFF3_FX_ADD(v23, v24);
+            int32_t v25 = eff3_fx_add(v23, v24);
             d2[1] = v25;
-            int32_t v27 = EFF3_FX_ADD(v1, (-31437357L));
-            int32_t v29 = EFF3_FX_ADD(v2, 54451099L);
-            int32_t v30 = EFF3_FX_ADD(v3, (-150954117L));
+            int32_t v27 = eff3_fx_add(v1, (-31437357L));
+            int32_t v29 = eff3_fx_add(v2, 54451099L);
+            int32_t v30 = eff3_fx_add(v3, (-150954117L));
             int32_t v31 = eff3_fx_mul16_1(v27, v27);
             int32_t v32 = eff3_fx_mul16_1(v29, v29);
-            int32_t v33 = EFF3_FX_ADD(v31, v32);
+            int32_t v33 = eff3_fx_add(v31, v32);
             int32_t v34 = eff3_fx_mul16_1(v30, v30);
-            int32_t v35 = EFF3_FX_ADD(v33, v34);
+            int32_t v35 = eff3_fx_add(v33, v34);
             d2[2] = v35;
-            int32_t v37 = EFF3_FX_ADD(v1, 33818446L);
-            int32_t v39 = EFF3_FX_ADD(v2, 58575267L);
-            int32_t v41 = EFF3_FX_ADD(v3, (-162387497L));
+            int32_t v37 = eff3_fx_add(v1, 33818446L);
+            int32_t v39 = eff3_fx_add(v2, 58575267L);
+            int32_t v41 = eff3_fx_add(v3, (-162387497L));
             int32_t v42 = eff3_fx_mul16_1(v37, v37);
             int32_t v43 = eff3_fx_mul16_1(v39, v39);
-            int32_t v44 = EFF3_FX_ADD(v42, v43);
+            int32_t v44 = eff3_fx_add(v42, v43);
             int32_t v45 = eff3_fx_mul16_1(v41, v41);
-            int32_t v46 = EFF3_FX_ADD(v44, v45);
+            int32_t v46 = eff3_fx_add(v44, v45);
             d2[3] = v46;
-            int32_t v47 = EFF3_FX_ADD(v1, (-31437357L));
-            int32_t v49 = EFF3_FX_ADD(v2, (-54451099L));
-            int32_t v50 = EFF3_FX_ADD(v3, (-150954117L));
+            int32_t v47 = eff3_fx_add(v1, (-31437357L));
+            int32_t v49 = eff3_fx_add(v2, (-54451099L));
+            int32_t v50 = eff3_fx_add(v3, (-150954117L));
             int32_t v51 = eff3_fx_mul16_1(v47, v47);
             int32_t v52 = eff3_fx_mul16_1(v49, v49);
-            int32_t v53 = EFF3_FX_ADD(v51, v52);
+            int32_t v53 = eff3_fx_add(v51, v52);
             int32_t v54 = eff3_fx_mul16_1(v50, v50);
-            int32_t v55 = EFF3_FX_ADD(v53, v54);
+            int32_t v55 = eff3_fx_add(v53, v54);
             d2[4] = v55;
-            int32_t v56 = EFF3_FX_ADD(v1, 33818446L);
-            int32_t v58 = EFF3_FX_ADD(v2, (-58575267L));
-            int32_t v59 = EFF3_FX_ADD(v3, (-162387497L));
+            int32_t v56 = eff3_fx_add(v1, 33818446L);
+            int32_t v58 = eff3_fx_add(v2, (-58575267L));
+            int32_t v59 = eff3_fx_add(v3, (-162387497L));
             int32_t v60 = eff3_fx_mul16_1(v56, v56);
             int32_t v61 = eff3_fx_mul16_1(v58, v58);
-            int32_t v62 = EFF3_FX_ADD(v60, v61);
+            int32_t v62 = eff3_fx_add(v60, v61);
             int32_t v63 = eff3_fx_mul16_1(v59, v59);
-            int32_t v64 = EFF3_FX_ADD(v62, v63);
+            int32_t v64 = eff3_fx_add(v62, v63);
             d2[5] = v64;
-            int32_t v66 = EFF3_FX_ADD(v1, (-67636892L));
-            int32_t v68 = EFF3_FX_ADD(v2, 0L);
-            int32_t v69 = EFF3_FX_ADD(v3, (-162387497L));
+            int32_t v66 = eff3_fx_add(v1, (-67636892L));
+            int32_t v68 = eff3_fx_add(v2, 0L);
+            int32_t v69 = eff3_fx_add(v3, (-162387497L));
             int32_t v70 = eff3_fx_mul16_1(v66, v66);
             int32_t v71 = eff3_fx_mul16_1(v68, v68);
-            int32_t v72 = EFF3_FX_ADD(v70, v71);
+            int32_t v72 = eff3_fx_add(v70, v71);
             int32_t v73 = eff3_fx_mul16_1(v69, v69);
-            int32_t v74 = EFF3_FX_ADD(v72, v73);
+            int32_t v74 = eff3_fx_add(v72, v73);
             d2[6] = v74;
-            int32_t v76 = EFF3_FX_ADD(v1, 0L);
-            int32_t v78 = EFF3_FX_ADD(v2, 0L);
-            int32_t v80 = EFF3_FX_ADD(v3, (-193274251L));
+            int32_t v76 = eff3_fx_add(v1, 0L);
+            int32_t v78 = eff3_fx_add(v2, 0L);
+            int32_t v80 = eff3_fx_add(v3, (-193274251L));
             int32_t v81 = eff3_fx_mul16_1(v76, v76);
             int32_t v82 = eff3_fx_mul16_1(v78, v78);
-            int32_t v83 = EFF3_FX_ADD(v81, v82);
+            int32_t v83 = eff3_fx_add(v81, v82);
             int32_t v84 = eff3_fx_mul16_1(v80, v80);
-            int32_t v85 = EFF3_FX_ADD(v83, v84);
+            int32_t v85 = eff3_fx_add(v83, v84);
             d2[7] = v85;
         }
-        for (k = 1; k < 8; ++k)
-            if (d2[k] < d2[kb])
+        for (k = 1; k < 8; ++k) {
+            if (d2[k] < d2[kb]) {
                 kb = k;
-        for (j = 0; j < 3; ++j)
-            dl[j] = (kb >> j) & 1 ? eff3_hi(j) : eff3_lo(j);
+            }
+        }
+        for (j = 0; j < 3; ++j) {
+            dl[j] = ((((unsigned int)kb >> (unsigned int)j) & 1u) != 0u) ? eff3_hi(j) : eff3_lo(j);
+        }
     }
     f = eff3_ntip(dl, t, aux);
     while (evals < EFF3_NEWTON_EVALS) {
         eff3_ngrad(aux, g, mid);
-        fresh = evals < EFF3_NEWTON_HESSIANS;
-        if (fresh)
+        const bool fresh = evals < EFF3_NEWTON_HESSIANS;
+        if (fresh) {
             eff3_nhess(aux, mid, h);
-        if (!eff3_newton_step(dl, g, h, fresh ? -1 : sj, gpj, spj, step))
+        }
+        if (eff3_newton_step(dl, g, h, fresh ? -1 : sj, gpj, spj, step) == 0) {
             return;
+        }
         for (;;) {
             EFF3_TRIAL(dl, step, trial);
             ++evals;
             ft = eff3_ntip(trial, t, auxt);
-            if (ft < f)
+            if (ft < f) {
                 break;
-            if (evals >= EFF3_NEWTON_EVALS)
+            }
+            if (evals >= EFF3_NEWTON_EVALS) {
                 return;
+            }
             eff3_shorten(dl, trial, g, f, ft, step);
         }
         sj = -1;  /* the one variable this step moved, if only one did: the next step's secant */
@@ -2231,25 +2376,31 @@ int eff3_inverse(const eff3_real tip[3], eff3_real p[3])
         } else if (t[i] < -EFF3_TIP_BOUND) {
             t[i] = -EFF3_TIP_BOUND;
             status = EFF3_UNREACHABLE;
+        } else {
+            /* within the bound */
         }
         tr[i] = eff3_fx_from_float(t[i], -32);
     }
     arc = eff3_arc(tr, dls);
-    if (arc && status == EFF3_OK) {
-        if (dls[0] < (-9534632L) || dls[0] > 273L)
+    if (arc != 0 && status == EFF3_OK) {
+        if (dls[0] < (-9534632L) || dls[0] > 273L) {
             status = EFF3_UNREACHABLE;
-        if (dls[1] < (-9534632L) || dls[1] > 273L)
+        }
+        if (dls[1] < (-9534632L) || dls[1] > 273L) {
             status = EFF3_UNREACHABLE;
-        if (dls[2] < (-9534632L) || dls[2] > 273L)
+        }
+        if (dls[2] < (-9534632L) || dls[2] > 273L) {
             status = EFF3_UNREACHABLE;
+        }
     } else {
         status = EFF3_UNREACHABLE;
     }
     if (status == EFF3_OK) {
-        for (i = 0; i < 3; ++i)
+        for (i = 0; i < 3; ++i) {
             dl[i] = eff3_clampi(eff3_dl_of_dls(dls[i], i), eff3_lo(i), eff3_hi(i));
+        }
     } else {
-        eff3_nearest(tr, arc ? dls : 0, dl);
+        eff3_nearest(tr, (arc != 0) ? dls : NULL, dl);
     }
     p[0] = eff3_m0_inv(dl[0]);
     p[1] = eff3_m0_inv(dl[1]);

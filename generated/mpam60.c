@@ -14,6 +14,8 @@
 
 #include <float.h>
 #include <math.h>
+#include <stdbool.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #define casadi_real mpam60_real
@@ -22,11 +24,11 @@
 /* ------------------------------------------------ CasADi-generated internals */
 /* How to prefix internal symbols */
 #ifdef CASADI_CODEGEN_PREFIX
-  #define CASADI_NAMESPACE_CONCAT(NS, ID) _CASADI_NAMESPACE_CONCAT(NS, ID)
-  #define _CASADI_NAMESPACE_CONCAT(NS, ID) NS ## ID
+  #define CASADI_NAMESPACE_CONCAT(NS, ID) CASADI_NAMESPACE_CONCAT2(NS, ID)
+  #define CASADI_NAMESPACE_CONCAT2(NS, ID) NS ## ID
   #define CASADI_PREFIX(ID) CASADI_NAMESPACE_CONCAT(CODEGEN_PREFIX, ID)
 #else
-  #define CASADI_PREFIX(ID) _ ## ID
+  #define CASADI_PREFIX(ID) mpam60_cs_ ## ID
 #endif
 
 /* Add prefix to internal symbols */
@@ -63,22 +65,22 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   (void)iw; (void)w; (void)mem;
   casadi_real a0, a1, a2, a3, a4;
   a0=3.7248109658430730e-12f;
-  a1=arg[0]? arg[0][0] : 0;
+  a1=(arg[0]!=NULL) ? arg[0][0] : 0.0f;
   a2=(a0*a1);
-  if (res[0]!=0) res[0][0]=a2;
+  if (res[0]!=NULL) { res[0][0]=a2; }
   a2=6.2831854820251465e-01f;
   a3=-1.7484556000744970e-08f;
   a4=8.5446041175986251e-11f;
   a4=(a4*a1);
   a3=(a3-a4);
   a2=(a2+a3);
-  if (res[1]!=0) res[1][0]=a2;
+  if (res[1]!=NULL) { res[1][0]=a2; }
   a2=2.4911333978967234e-10f;
   a2=(a2*a1);
-  if (res[2]!=0) res[2][0]=a2;
+  if (res[2]!=NULL) { res[2][0]=a2; }
   a2=0.f;
-  if (res[3]!=0) res[3][0]=a2;
-  if (res[4]!=0) res[4][0]=a0;
+  if (res[3]!=NULL) { res[3][0]=a2; }
+  if (res[4]!=NULL) { res[4][0]=a0; }
   a0=-5.0223922870020133e-11f;
   a2=1.f;
   a3=8.0901699437494745e-01f;
@@ -90,7 +92,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a2=(a2-a3);
   a2=(float)sqrtf(a2);
   a0=(a0/a2);
-  if (res[5]!=0) res[5][0]=a0;
+  if (res[5]!=NULL) { res[5][0]=a0; }
   return 0;
 }
 
@@ -106,7 +108,7 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   casadi_real a24, a25, a26, a27, a28;
   a00=3.5816582234952125e+02f;
   a01=-2.6967233145831582e+01f;
-  a02=arg[0]? arg[0][0] : 0;
+  a02=(arg[0]!=NULL) ? arg[0][0] : 0.0f;
   a03=2.2428411314834306e-07f;
   a02=(a02-a03);
   a03=(a01*a02);
@@ -170,17 +172,17 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a27=(a05*a26);
   a21=(a21/a27);
   a28=(-a21);
-  if (res[0]!=0) res[0][0]=a28;
-  if (res[1]!=0) res[1][0]=a16;
+  if (res[0]!=NULL) { res[0][0]=a28; }
+  if (res[1]!=NULL) { res[1][0]=a16; }
   a28=1.8582405494188372e+03f;
   a01=(a01/a11);
   a03=(a03/a11);
-  a11=(a08<=a09);
-  a09=(a09<=a08);
+  a11=((a08<=a09) ? 1.0f : 0.0f);
+  a09=((a09<=a08) ? 1.0f : 0.0f);
   a09=(a11+a09);
   a11=(a11/a09);
-  a09=(a02<=a06);
-  a06=(a06<=a02);
+  a09=((a02<=a06) ? 1.0f : 0.0f);
+  a06=((a06<=a02) ? 1.0f : 0.0f);
   a06=(a09+a06);
   a09=(a09/a06);
   a07=(a07*a09);
@@ -238,7 +240,7 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a21=(a21*a05);
   a28=(a28-a21);
   a28=(-a28);
-  if (res[2]!=0) res[2][0]=a28;
+  if (res[2]!=NULL) { res[2][0]=a28; }
   return 0;
 }
 
@@ -613,89 +615,125 @@ static int mpam60_s1(const mpam60_real **arg, mpam60_real **res, int *iw, mpam60
 {
     const mpam60_real p = arg[0][0];
     (void)iw; (void)w; (void)mem;
-    if (res[0]) {
+    if ((res[0] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 6.488359213108197e-05f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 47) k = 47;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 47) {
+            k = 47;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_dl[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[0]) res[0][0] = v;
+        res[0][0] = v;  /* the only slot: tested above */
     }
-    if (res[1]) {
+    if ((res[1] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 4.325572808738798e-05f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 31) k = 31;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 31) {
+            k = 31;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_beta[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[1]) res[1][0] = v;
+        res[1][0] = v;  /* the only slot: tested above */
     }
-    if (res[2]) {
+    if ((res[2] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 6.488359213108197e-05f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 47) k = 47;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 47) {
+            k = 47;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_dr[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[2]) res[2][0] = v;
+        res[2][0] = v;  /* the only slot: tested above */
     }
-    if (res[3]) {
+    if ((res[3] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 6.488359213108197e-05f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 47) k = 47;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 47) {
+            k = 47;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_p_o[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[3]) res[3][0] = v;
+        res[3][0] = v;  /* the only slot: tested above */
     }
-    if (res[4]) {
+    if ((res[4] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 0.00012976718426216394f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 95) k = 95;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 95) {
+            k = 95;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_ddl_dp[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[4]) res[4][0] = v;
+        res[4][0] = v;  /* the only slot: tested above */
     }
-    if (res[5]) {
+    if ((res[5] != NULL)) {
         mpam60_real y = (p - 60213.55859375f) * 8.651145617477596e-05f;
         int k = (int)y;
-        mpam60_real u, v;
+        mpam60_real u;
+        mpam60_real v;
         const mpam60_real *c;
-        if (k < 0) k = 0;
-        else if (k > 63) k = 63;
+        if (k < 0) {
+            k = 0;
+        } else if (k > 63) {
+            k = 63;
+        } else {
+            /* k is the piece */
+        }
         u = y - (mpam60_real)k;
         c = mpam60_sur_dbeta_dp[k];
         v = MPAM60_RD(c[2]);
         v = v * u + MPAM60_RD(c[1]);
         v = v * u + MPAM60_RD(c[0]);
-        if (res[5]) res[5][0] = v;
+        res[5][0] = v;  /* the only slot: tested above */
     }
     return 0;
 }
@@ -704,12 +742,12 @@ static int mpam60_s1(const mpam60_real **arg, mpam60_real **res, int *iw, mpam60
 /* Inputs are classified on their bit patterns: the order key of a float is an integer in the
  * order of the reals (+0 and -0 both 0), |key| >= KEY_INF is NaN or Inf.  Integer comparisons:
  * no compiler flag (-ffast-math assumes no NaN and no Inf, flushes subnormals) changes them. */
-#define MPAM60_KEY_INF   2139095040L
-#define MPAM60_KEY_P_MIN 0L
-#define MPAM60_KEY_P_MAX 1229148160L
-#define MPAM60_KEY_P_C   1198208399L
-#define MPAM60_KEY_DL_MIN -1010957071L
-#define MPAM60_KEY_DL_MAX 879809214L
+#define MPAM60_KEY_INF   2139095040
+#define MPAM60_KEY_P_MIN 0
+#define MPAM60_KEY_P_MAX 1229148160
+#define MPAM60_KEY_P_C   1198208399
+#define MPAM60_KEY_DL_MIN -1010957071
+#define MPAM60_KEY_DL_MAX 879809214
 
 typedef union {
     mpam60_real f;
@@ -720,13 +758,23 @@ static int32_t mpam60_key(mpam60_real x)
 {
     mpam60_bits b;
     b.f = x;
-    return (b.u & 0x80000000UL) ? -(int32_t)(b.u & 0x7fffffffUL) : (int32_t)b.u;
+    uint32_t m = b.u & 0x7fffffffUL;
+    int32_t k = (int32_t)m;
+    if ((b.u & 0x80000000UL) != 0U) {
+        k = -k;
+    }
+    return k;
 }
 
 static mpam60_real mpam60_of_key(int32_t k)
 {
     mpam60_bits b;
-    b.u = k >= 0 ? (uint32_t)k : ((uint32_t)(-k) | 0x80000000UL);
+    if (k >= 0) {
+        b.u = (uint32_t)k;
+    } else {
+        int32_t m = -k;
+        b.u = (uint32_t)m | 0x80000000UL;
+    }
     return b.f;
 }
 
@@ -739,8 +787,8 @@ int mpam60_forward(mpam60_real p_i, mpam60_state *out)
     mpam60_real p = p_i;
     int32_t k = mpam60_key(p_i);
     int status = MPAM60_OK;
-    if (k < MPAM60_KEY_P_MIN || k > MPAM60_KEY_P_MAX) { /* the in-range path costs two comparisons */
-        if (k >= MPAM60_KEY_INF || k <= -MPAM60_KEY_INF) {
+    if ((k < MPAM60_KEY_P_MIN) || (k > MPAM60_KEY_P_MAX)) { /* the in-range path costs two comparisons */
+        if ((k >= MPAM60_KEY_INF) || (k <= -MPAM60_KEY_INF)) {
             p = MPAM60_P_MIN;
             k = MPAM60_KEY_P_MIN;
             status = MPAM60_NOT_FINITE;
@@ -762,11 +810,11 @@ int mpam60_forward(mpam60_real p_i, mpam60_state *out)
     res[4] = &out->ddl_dp;
     res[5] = &out->dbeta_dp;
     if (k >= MPAM60_KEY_P_C) {
-        out->stage = 1;
-        mpam60_s1(arg, res, iw, w, 0);
+        out->stage = 1U;
+        (void)mpam60_s1(arg, res, iw, w, 0);
     } else {
-        out->stage = 0;
-        mpam60_s0(arg, res, iw, w, 0);
+        out->stage = 0U;
+        (void)mpam60_s0(arg, res, iw, w, 0);
     }
     (void)iw;
     (void)k;
@@ -780,87 +828,117 @@ static mpam60_real mpam60_dl1(int32_t key)
     mpam60_real *res[6];
     int iw[1];
     mpam60_real w[5];
-    mpam60_real p = mpam60_of_key(key), dl = 0;
+    mpam60_real p = mpam60_of_key(key);
+    mpam60_real dl = 0.0f;
     int i;
-    for (i = 0; i < 6; ++i)
-        res[i] = 0;
+    for (i = 0; i < 6; ++i) {
+        res[i] = NULL;
+    }
     arg[0] = &p;
     res[0] = &dl;
-    mpam60_s1(arg, res, iw, w, 0);
+    (void)mpam60_s1(arg, res, iw, w, 0);
     (void)iw;
     return dl;
 }
 
 /* The forward's dl at key k has reached dl (falling with p on the contact branch). */
-static int mpam60_reached(int32_t k, mpam60_real dl)
+static bool mpam60_reached(int32_t k, mpam60_real dl)
 {
     return mpam60_dl1(k) <= dl;
 }
 
-/* The lowest key in [1198208399L, 1229148160L] whose forward dl has reached dl, from a first guess
- * and dp/ddl there: one step of Newton on the forward's own dl, the window of 16L keys either side of
+/* The lowest key in [1198208399, 1229148160] whose forward dl has reached dl, from a first guess
+ * and dp/ddl there: one step of Newton on the forward's own dl, the window of 16 keys either side of
  * it, then bisection; if the answer lies outside the window, doubling steps away from it first.
  * Each loop at most 40 passes; the steps stop doubling at 2^30. */
 static mpam60_real mpam60_search(mpam60_real dl, mpam60_real guess, mpam60_real dpdl)
 {
-    int32_t lo, hi, step, c, k = mpam60_key(guess);
+    int32_t lo;
+    int32_t hi;
+    int32_t step;
+    int32_t c;
+    int32_t k = mpam60_key(guess);
+    mpam60_real next;
+    mpam60_real p = mpam60_of_key(1198208399);
+    bool done = false;
+    bool found = false;
     int n;
-    if (!(k >= 1198208399L))
-        k = 1198208399L;
-    else if (k > 1229148160L)
-        k = 1229148160L;
-    guess = mpam60_of_key(k) + (dl - mpam60_dl1(k)) * dpdl;
-    k = mpam60_key(guess);
-    if (!(k >= 1198208399L))
-        k = 1198208399L;
-    else if (k > 1229148160L)
-        k = 1229148160L;
+    if (!(k >= 1198208399)) {
+        k = 1198208399;
+    } else if (k > 1229148160) {
+        k = 1229148160;
+    } else {
+        /* k inside the piece */
+    }
+    next = mpam60_of_key(k) + ((dl - mpam60_dl1(k)) * dpdl);
+    k = mpam60_key(next);
+    if (!(k >= 1198208399)) {
+        k = 1198208399;
+    } else if (k > 1229148160) {
+        k = 1229148160;
+    } else {
+        /* k inside the piece */
+    }
     /* not reached at lo (or lo below the piece), reached at hi (the top of the piece reaches every dl of it) */
-    lo = k - 1198208399L > 16L ? k - 16L : 1198208399L - 1;
-    hi = 1229148160L - k > 16L ? k + 16L : 1229148160L;
-    if (lo >= 1198208399L && mpam60_reached(lo, dl)) {
-        if (mpam60_reached(1198208399L, dl))  /* the piece's first pressure (gap = 0: dl = 0 at p = 0) */
-            return mpam60_of_key(1198208399L);
+    lo = ((k - 1198208399) > 16) ? (k - 16) : (1198208399 - 1);
+    hi = ((1229148160 - k) > 16) ? (k + 16) : 1229148160;
+    if ((lo >= 1198208399) && mpam60_reached(lo, dl)) {
+        if (mpam60_reached(1198208399, dl)) {  /* the piece's first pressure (gap = 0: dl = 0 at p = 0) */
+            done = true;
+        }
         hi = lo;
-        lo = 1198208399L - 1;
-        for (n = 0, step = 1; n < 40 && hi > 1198208399L; ++n) {
-            c = step > hi - 1198208399L ? 1198208399L : hi - step;
+        lo = 1198208399 - 1;
+        step = 1;
+        found = done;
+        for (n = 0; (!found) && (n < 40) && (hi > 1198208399); ++n) {
+            c = (step > (hi - 1198208399)) ? 1198208399 : (hi - step);
             if (!mpam60_reached(c, dl)) {
                 lo = c;
-                break;
-            }
-            hi = c;
-            if (step < 1073741824L)
-                step += step;
-        }
-    } else if (hi < 1229148160L && !mpam60_reached(hi, dl)) {
-        lo = hi;
-        hi = 1229148160L;
-        for (n = 0, step = 1; n < 40 && lo < 1229148160L; ++n) {
-            c = step >= 1229148160L - lo ? 1229148160L : lo + step;
-            if (c == 1229148160L || mpam60_reached(c, dl)) {
+                found = true;
+            } else {
                 hi = c;
-                break;
+                if (step < 1073741824) {
+                    step += step;
+                }
             }
-            lo = c;
-            if (step < 1073741824L)
-                step += step;
         }
+    } else if ((hi < 1229148160) && !mpam60_reached(hi, dl)) {
+        lo = hi;
+        hi = 1229148160;
+        step = 1;
+        for (n = 0; (!found) && (n < 40) && (lo < 1229148160); ++n) {
+            c = (step >= (1229148160 - lo)) ? 1229148160 : (lo + step);
+            if ((c == 1229148160) || mpam60_reached(c, dl)) {
+                hi = c;
+                found = true;
+            } else {
+                lo = c;
+                if (step < 1073741824) {
+                    step += step;
+                }
+            }
+        }
+    } else {
+        /* bracketed by the window */
     }
-    for (n = 0; n < 40 && hi - lo > 1; ++n) {
-        int32_t mid = lo + (hi - lo) / 2;
-        if (mpam60_reached(mid, dl))
-            hi = mid;
-        else
-            lo = mid;
+    if (!done) {
+        for (n = 0; (n < 40) && ((hi - lo) > 1); ++n) {
+            int32_t mid = lo + ((hi - lo) / 2);
+            if (mpam60_reached(mid, dl)) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        p = mpam60_of_key(hi);
     }
-    return mpam60_of_key(hi);
+    return p;
 }
 
 int mpam60_inverse(mpam60_real dl, mpam60_real *p_i)
 {
     int32_t k = mpam60_key(dl);
-    if (k >= MPAM60_KEY_INF || k <= -MPAM60_KEY_INF) {
+    if ((k >= MPAM60_KEY_INF) || (k <= -MPAM60_KEY_INF)) {
         *p_i = MPAM60_P_MIN;
         return MPAM60_NOT_FINITE;
     }
@@ -872,19 +950,24 @@ int mpam60_inverse(mpam60_real dl, mpam60_real *p_i)
         *p_i = 60213.5546875f;
         return MPAM60_UNREACHABLE;
     }
-    if (k >= 0L && k <= 879809214L) { /* dl in [0.0f, 2.242840935196e-07f] */
+    if (k >= 0) { /* dl in [0.0f, 2.242840935196e-07f]: k <= KEY_DL_MAX holds here */
         {
-            mpam60_real p;
-            p = dl * 268469993472.0f;  /* stage 0: dl = l0 eps0 p */
-            if (!(p >= 0.0f)) p = 0.0f;  /* also catches NaN */
-            else if (p > 60213.5546875f) p = 60213.5546875f;
+            mpam60_real p = dl * 268469993472.0f;  /* stage 0: dl = l0 eps0 p */
+            if (!(p >= 0.0f)) {  /* also catches NaN */
+                p = 0.0f;
+            } else if (p > 60213.5546875f) {
+                p = 60213.5546875f;
+            } else {
+                /* inside the stage */
+            }
             *p_i = p;
             return MPAM60_OK;
         }
     }
     {
-        mpam60_real p;
-        mpam60_real v, dpdl = 0;
+        mpam60_real p = 0.0f;  /* written by mpam60_inv1 through res[0] */
+        mpam60_real v = 0.0f;
+        mpam60_real dpdl = 0.0f;
         const mpam60_real *arg[1];
         mpam60_real *res[3];
         int iw[1];
@@ -893,7 +976,7 @@ int mpam60_inverse(mpam60_real dl, mpam60_real *p_i)
         res[0] = &p;
         res[1] = &v;
         res[2] = &dpdl;
-        mpam60_inv1(arg, res, iw, w, 0);  /* the explicit inverse: a first guess and its slope */
+        (void)mpam60_inv1(arg, res, iw, w, 0);  /* the explicit inverse: a first guess and its slope */
         (void)v;
         (void)iw;
         p = mpam60_search(dl, p, dpdl);

@@ -142,7 +142,9 @@ static int16_t mpam60_q15_lerp8(const int16_t *t, uint8_t f)
 {
     const int16_t a = MPAM60_Q15_RD(t, 0);
     const int16_t d = (int16_t)(MPAM60_Q15_RD(t, 1) - a);
-    return (int16_t)(a + (int16_t)(((int32_t)d * f + 128L) >> 8));
+    const int32_t q = ((int32_t)d * (int32_t)f) + 128;
+    const uint16_t h = (uint16_t)((uint32_t)q >> 8);  /* bits 8..23 of q: floor(q / 256), which fits int16_t */
+    return (int16_t)(a + (int16_t)h);
 }
 
 int mpam60_q15_forward(uint16_t code, mpam60_q15_state *out)
@@ -224,7 +226,7 @@ int mpam60_q15_inverse(int16_t dl, uint16_t *code)
         *code = 3968u;
         return MPAM60_Q15_UNREACHABLE;
     }
-    if (dl >= 0 && dl <= 1) { /* stage 0 */
+    if (dl >= 0) { /* stage 0 (dl <= DL_MAX_RAW holds here) */
         *code = mpam60_q15_bisect(dl, 0u, 4932u, 1);
         return MPAM60_Q15_OK;
     }

@@ -377,7 +377,7 @@ def test_budget_catches_a_table_in_ram(tmp_path):
     gen.mkdir()
     (gen / "big.h").write_text(
         "typedef float big_real;\ntypedef struct { big_real dl; unsigned char stage; } big_state;\n"
-        "#define BIG_FIELDS(X) X(dl)\n#define BIG_NFIELDS 1\n#define BIG_HAS_INVERSE 0\n"
+        "#define BIG_FIELD_LIST MPAM_FIELD(dl)\n#define BIG_NFIELDS 1\n#define BIG_HAS_INVERSE 0\n"
         "int big_forward(big_real p_i, big_state *out);\n")
     (gen / "big.c").write_text(
         '#include "big.h"\nstatic const float t[20] = {' + ", ".join(f"{i}.5f" for i in range(20)) + "};\n"

@@ -3,13 +3,12 @@
 Every tier of a scene the project ships nothing like (mpam60's tube with another braid and length,
 each tier pinned) is emitted once per module, unmeasured, and checked with cppcheck's MISRA addon,
 cppcheck's own checks, host gcc, avr-gcc and clang -Weverything (mpam_codegen/check/misra.py).
-A finding above the recorded ceiling of its tier fails: the ceilings of mandatory and required
-rules are the findings still open (docs/misra.md lists them; the target is 0), so a new finding
-of any tool fails here.  docs/misra.md must be what `python -m mpam_codegen misra` writes now.
+Any finding of a mandatory or required rule, of cppcheck's checks or of a compiler fails; advisory
+findings must have a rationale in the record and stay under the tier's ceiling, so a new finding of
+any tool fails here.  docs/misra.md must be what `python -m mpam_codegen misra` writes now.
 """
 from __future__ import annotations
 
-import collections
 from pathlib import Path
 
 import pytest
@@ -35,17 +34,18 @@ TIERS = {
     "effector_casadi": ("effector", "newton", "float"),
 }
 
-#: The open findings per tier (tool or MISRA category -> count) measured when this test was written:
-#: ceilings, not goals.  Lower one when a change removes findings; never raise one.
-CEILING = {
-    "generic": {"required": 1, "cppcheck": 6},
-    "generic_double": {"required": 1, "cppcheck": 5},
-    "newton": {"required": 1, "cppcheck": 2},
-    "newton_double": {"required": 1, "cppcheck": 1},
-    "surrogate": {"required": 1, "cppcheck": 8},
-    "q15": {"required": 2, "cppcheck": 1},
-    "effector_rt": {"required": 1, "clang": 2},
-    "effector_casadi": {"required": 2, "clang": 5, "cppcheck": 9},
+#: Advisory MISRA findings per tier measured when this test was written (each rule has a rationale in
+#: docs/misra.md): ceilings, not goals.  Lower one when a change removes findings; never raise one.
+#: Every other finding (a mandatory or required rule, cppcheck's checks, gcc, avr-gcc, clang) fails.
+ADVISORY_CEILING = {
+    "generic": 86,
+    "generic_double": 86,
+    "newton": 26,
+    "newton_double": 26,
+    "surrogate": 41,
+    "q15": 34,
+    "effector_rt": 121,
+    "effector_casadi": 120,
 }
 
 
@@ -74,23 +74,22 @@ def checked(tmp_path_factory):
     return out
 
 
-def _counts(fs):
-    c = collections.Counter()
-    for f in fs:
-        c[f.category if f.tool == "misra" else f.tool] += 1
-    return c
+@needs
+@pytest.mark.parametrize("tier", list(TIERS))
+def test_no_required_finding_and_no_warning(checked, tier):
+    fs, _, _ = checked[tier]
+    bad = [f for f in fs if not (f.tool == "misra" and f.category == "advisory")]
+    assert bad == [], f"{tier}: findings of a mandatory or required rule, or warnings:\n" + "\n".join(map(str, bad))
 
 
 @needs
 @pytest.mark.parametrize("tier", list(TIERS))
-def test_no_new_finding(checked, tier):
+def test_advisory_findings_recorded(checked, tier):
     fs, _, _ = checked[tier]
-    got = _counts(fs)
-    ceil = CEILING[tier]
-    over = {k: v for k, v in got.items() if k != "advisory" and v > ceil.get(k, 0)}
-    assert not over, f"{tier}: new findings {over} (ceiling {ceil}):\n" + "\n".join(
-        map(str, [f for f in fs if f.category != "advisory"]))
-    assert got["mandatory"] == 0
+    adv = [f for f in fs if f.tool == "misra" and f.category == "advisory"]
+    assert len(adv) <= ADVISORY_CEILING[tier], f"{tier}: {len(adv)} advisory findings, ceiling {ADVISORY_CEILING[tier]}"
+    unrecorded = sorted({f.rule for f in adv} - set(report.RATIONALE))
+    assert unrecorded == [], f"{tier}: advisory rules without a rationale in reports/misra.py: {unrecorded}"
 
 
 @needs
@@ -114,6 +113,8 @@ def test_deviation_record_is_current(tmp_path):
     want = report.render(report.measure(ROOT / "generated", tmp_path))
     got = (ROOT / "docs" / "misra.md").read_text(encoding="utf-8")
     assert got == want, "docs/misra.md is stale: run `python -m mpam_codegen misra`"
+    assert "None." in want.split("## Mandatory and required")[1].split("##")[0], "open required findings in generated/"
+    assert "No warnings." in want.split("## Other tools")[1].split("##")[0], "warnings in generated/"
     for rule in [ln.split("|")[1].strip() for ln in want.split("## Advisory")[1].split("##")[0].splitlines()
                  if ln.startswith("| ") and ln[2].isdigit()]:
         assert M.category(rule) == "advisory" and rule in report.RATIONALE, rule

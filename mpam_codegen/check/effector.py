@@ -150,7 +150,7 @@ def run_avr(elfs: Sequence[Path], jacobian: bool = True, timeout: float = 300.0)
 
 
 def footprint(name: str, gen_dir: Path, out_dir: Path) -> dict:
-    """verify_avr.model_footprint of <name>.c alone (the header's <NAME>_FIELDS(X) names the tip's scalars)."""
+    """verify_avr.model_footprint of <name>.c alone (the header's <NAME>_FIELD_LIST names the tip's scalars)."""
     return verify_avr.model_footprint(name, gen_dir, out_dir)
 
 

@@ -150,15 +150,26 @@ def compiler(tool: str, c_file: Path, work: Path) -> list[Finding]:
 
 
 def mutable_statics(c_file: Path, work: Path) -> list[str]:
-    """Objects with static storage that are not const (data, bss), from gcc and nm: reentrancy."""
+    """Objects with static storage that are not const (data, bss), from gcc and nm, and any reference to
+    ``errno`` (a library call that writes shared state): reentrancy.  Also for avr-gcc's object when
+    avr-gcc is here (an AVR symbol is reported as ``avr:<name>``)."""
     src = _stage(c_file, work / "nm")
-    obj = src.with_suffix(".o")
-    r = runner.run(["gcc", "-std=c99", "-O0", f"-I{src.parent}", "-c", src.name, "-o", obj.name], cwd=src.parent,
-                   timeout=600)
-    if r.returncode != 0:
-        raise RuntimeError(f"{c_file}: gcc failed: {r.stderr.strip()}")
-    r = runner.run(["nm", obj.name], cwd=src.parent, timeout=60)
-    return [ln.split()[-1] for ln in r.stdout.splitlines() if len(ln.split()) == 3 and ln.split()[1] in "bBdDcC"]
+    out = []
+    builds = [("", "gcc", "nm", ())]
+    if shutil.which("avr-gcc") and shutil.which("avr-nm"):
+        builds.append(("avr:", "avr-gcc", "avr-nm", ("-mmcu=atmega2560", "-Os")))
+    for tag, cc, nm, flags in builds:
+        obj = src.with_name(src.stem + (".avr.o" if tag else ".o"))
+        r = runner.run([cc, "-std=c99", "-O0", *flags, f"-I{src.parent}", "-c", src.name, "-o", obj.name],
+                       cwd=src.parent, timeout=600)
+        if r.returncode != 0:
+            raise RuntimeError(f"{c_file}: {cc} failed: {r.stderr.strip()}")
+        r = runner.run([nm, obj.name], cwd=src.parent, timeout=60)
+        for ln in r.stdout.splitlines():
+            f = ln.split()
+            if (len(f) == 3 and f[1] in "bBdDcC") or (len(f) == 2 and f[0] == "U" and f[1] == "errno"):
+                out.append(tag + f[-1])
+    return out
 
 
 def file_scope_reserved(c_text: str) -> list[str]:

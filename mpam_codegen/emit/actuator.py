@@ -47,6 +47,8 @@ class InversePiece:
     key_p_lo: str = ""
     key_p_hi: str = ""
     rising: bool = False  # stage 1: the forward's dl rises with p on this piece (alpha above the lock)
+    test_lo: bool = True  # not final: k >= key_dl_lo is tested (False: implied by k >= KEY_DL_MIN)
+    test_hi: bool = True  # not final: k <= key_dl_hi is tested (False: implied by k <= KEY_DL_MAX)
     window: str = ""  # stage 1: keys either side of the first guess the search brackets first (integer literal)
 
 
@@ -277,6 +279,12 @@ def _inverse_data(scene: Scene, model: Model, tier: Tier,
         dlo, dhi = float(ft(min(dl_plo, dl_phi))), float(ft(max(dl_plo, dl_phi)))
         common = {"final": key == last, "dl_lo": L(dlo), "dl_hi": L(dhi), "p_lo": L(plo), "p_hi": L(phi),
                   "key_dl_lo": K(dlo), "key_dl_hi": K(dhi), "key_p_lo": K(plo), "key_p_hi": K(phi)}
+        # A test the range checks before it already imply is left out (cppcheck: a condition that is
+        # always true, knownConditionTrueFalse); one of the two stays, so the later pieces stay reachable.
+        lo_implied = real_key(dlo, real) <= real_key(dl_min, real)
+        hi_implied = real_key(dhi, real) >= real_key(dl_max, real)
+        common["test_lo"] = not lo_implied or hi_implied
+        common["test_hi"] = not hi_implied
         if key == "s0":
             k = model.act.l0 * model.const.eps0
             out.append(InversePiece(0, k_inv=L(1.0 / k) if k > 0 else None, **common))

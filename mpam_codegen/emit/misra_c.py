@@ -215,11 +215,14 @@ def real_logic(code: str) -> str:
 #: NULL and ints against 0 (14.4), real zeros and constants as reals (10.3, 10.4: the value C converts
 #: the int to), a real tested against 0 by >=/<= (a NaN stays "nonzero", as in C; clang's
 #: -Wfloat-equal), a pointer stepped by indexing (10.3), the const struct's pointers read by a
-#: non-const parameter (11.8: the pointed-to arrays were never const).  Each pair applies only where
+#: non-const parameter (11.8: the pointed-to arrays were never const), a local declared in the
+#: smallest block that uses it (cppcheck's variableScope).  Each pair applies only where
 #: CasADi's text is exactly the text it replaces (another CasADi version: left as it is).
 RUNTIME: dict[str, list[tuple[str, str]]] = {
-    "copy": [("  if (y) {\n    if (x) {", "  if (y != NULL) {\n    if (x != NULL) {")],
-    "clear": [("  if (x) {\n    for (i=0; i<n; ++i) *x++ = 0;", "  if (x != NULL) {\n    for (i=0; i<n; ++i) *x++ = 0.0;")],
+    "copy": [("  if (y) {\n    if (x) {", "  if (y != NULL) {\n    if (x != NULL) {"),
+             ("  casadi_int i;\n  if (y != NULL) {\n", "  if (y != NULL) {\n    casadi_int i;\n")],
+    "clear": [("  if (x) {\n    for (i=0; i<n; ++i) *x++ = 0;", "  if (x != NULL) {\n    for (i=0; i<n; ++i) *x++ = 0.0;"),
+              ("  casadi_int i;\n  if (x != NULL) {\n", "  if (x != NULL) {\n    casadi_int i;\n")],
     "norm_inf": [("  casadi_real ret = 0;", "  casadi_real ret = 0.0;")],
     "if_else": [("{ return c!=0 ? x : y;}", "{ return ((c>=0.0) && (c<=0.0)) ? y : x;}")],
     "house": [("  sigma=0;", "  sigma=0.0;"),
@@ -233,7 +236,10 @@ RUNTIME: dict[str, list[tuple[str, str]]] = {
            ("       x[r] = 0;", "       x[r] = 0.0;"),
            ("       x[v_row[k]] = 0;", "       x[v_row[k]] = 0.0;")],
     "qr_mv": [("    c = tr ? c1 : ncol-1-c1;", "    c = (tr != 0) ? c1 : ncol-1-c1;"),
-              ("    alpha=0;", "    alpha=0.0;")],
+              ("    alpha=0;", "    alpha=0.0;"),
+              ("  casadi_int ncol, c, c1, k;\n  casadi_real alpha;\n", "  casadi_int ncol, c1, k;\n"),
+              ("    c = (tr != 0) ? c1 : ncol-1-c1;\n    alpha=0.0;",
+               "    casadi_int c = (tr != 0) ? c1 : ncol-1-c1;\n    casadi_real alpha = 0.0;")],
     "qr_trs": [("  if (tr) {", "  if (tr != 0) {")],
     "qr_solve": [("    if (tr) {", "    if (tr != 0) {"),
                  ("      for (c=0; c<nrow_ext; ++c) w[c] = 0;", "      for (c=0; c<nrow_ext; ++c) w[c] = 0.0;"),

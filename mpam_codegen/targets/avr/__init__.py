@@ -482,7 +482,7 @@ def run_firmware_report(elf, *, fields: Optional[Sequence[str]] = None,
     """Run the firmware image(s) in simavr; return rows plus calibration and stack data.
 
     The columns of the rows come from the manifest written by build_firmware (the header's
-    <NAME>_FIELDS for an actuator); without a manifest ``fields`` names an actuator's
+    <NAME>_FIELD_LIST for an actuator); without a manifest ``fields`` names an actuator's
     fields.  ``timeout`` is per image (default 30 s + 0.25 s per input).
     """
     elf = Path(elf).resolve()

@@ -17,7 +17,7 @@
  * Output on UART0 (one line per input, '\n' terminated; floats are the 8 lowercase
  * hex digits of their IEEE-754 bit pattern, integers are decimal):
  *   o <overhead_fwd> <overhead_inv> <isr_cycles>   calibration, printed first
- *   f <status> <stage> <hex32 field>... <cycles>   forward, fields in <NAME>_FIELDS order
+ *   f <status> <stage> <hex32 field>... <cycles>   forward, fields in <NAME>_FIELD_LIST order
  *   i <status> <hex32 p_i> <cycles>                inverse
  * effector:
  *   f <status> <x> <y> <z> [<J00> ... <J22>] <dl1> <dl2> <dl3> <cycles>
@@ -65,7 +65,7 @@
 #define S_HAS_INVERSE H_CAT(SCENE_UC, _HAS_INVERSE)
 #ifndef HARNESS_EFFECTOR
 #define S_OUT         H_CAT(SCENE, _state)
-#define S_FIELDS      H_CAT(SCENE_UC, _FIELDS)
+#define S_FIELD_LIST  H_CAT(SCENE_UC, _FIELD_LIST)
 #else
 #define S_OUT         H_CAT(SCENE, _tip)
 #define S_HAS_JACOBIAN H_CAT(SCENE_UC, _HAS_JACOBIAN)
@@ -270,7 +270,9 @@ int main(void)
             put_int(st);
 #ifndef HARNESS_EFFECTOR
             put_u32(fwd_out.stage);
-            S_FIELDS(FIELD_PRINT)
+#define MPAM_FIELD FIELD_PRINT
+            S_FIELD_LIST
+#undef MPAM_FIELD
 #else
             put_real(fwd_out.x);
             put_real(fwd_out.y);

@@ -10,7 +10,7 @@
  *
  * Output on UART0 (one line per input, decimal integers):
  *   o <overhead_fwd> <overhead_inv> <isr_cycles>   calibration, printed first
- *   f <status> <stage> <raw field>... <cycles>     forward, one per code, fields in <NAME>_FIELDS order
+ *   f <status> <stage> <raw field>... <cycles>     forward, one per code, fields in <NAME>_FIELD_LIST order
  *   i <status> <code> <cycles>                     inverse, one per raw dl
  *   s <below_main> <below_call>                    peak stack (harness_common.h)
  *   done
@@ -36,7 +36,7 @@
 #define S_FORWARD     H_CAT(SCENE, _forward)
 #define S_INVERSE     H_CAT(SCENE, _inverse)
 #define S_OUT         H_CAT(SCENE, _state)
-#define S_FIELDS      H_CAT(SCENE_UC, _FIELDS)
+#define S_FIELD_LIST  H_CAT(SCENE_UC, _FIELD_LIST)
 #define S_HAS_INVERSE H_CAT(SCENE_UC, _HAS_INVERSE)
 
 typedef char harness_scene_must_be_q15[(H_CAT(SCENE_UC, _Q15) == 1) ? 1 : -1];
@@ -132,7 +132,9 @@ int main(void)
         uart_putc('f');
         put_int(st);
         put_u32(fwd_out.stage);
-        S_FIELDS(FIELD_PRINT)
+#define MPAM_FIELD FIELD_PRINT
+        S_FIELD_LIST
+#undef MPAM_FIELD
         put_u32(t);
         uart_putc('\n');
     }

@@ -365,7 +365,7 @@ def run_forward(exe: Path, pressures: Sequence[float], *,
     """Evaluate ``<name>_forward`` at each pressure (Pa) through the harness.
 
     Returns one dict per pressure, in input order, with keys ``status`` (int),
-    ``stage`` (int), then one float per field in ``<NAME>_FIELDS`` order.
+    ``stage`` (int), then one float per field in ``<NAME>_FIELD_LIST`` order.
     Field names are those parsed from the header by :func:`build_harness`
     (or ``fields`` if given; for an executable not built in this process they
     are asked from the harness itself). Inputs are passed exactly

@@ -104,7 +104,9 @@ static double run_passes(const real_t *p, long n, long r)
             double s = 0.0;
             st |= S(_forward)(p[i], &out);
 #define B_ADD(f) s += (double)out.f;
-            U(_FIELDS)(B_ADD)
+#define MPAM_FIELD B_ADD
+            U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef B_ADD
             acc += s + (double)out.stage;
         }

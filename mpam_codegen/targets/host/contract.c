@@ -99,11 +99,15 @@ static void do_forward(const unsigned long long *b)
     memset(&out, 0xff, sizeof out); /* NaN bit patterns: a field left unwritten is not finite */
     status = S(_forward)(from_bits(b[0]), &out);
 #define C_FIN(f) finite &= finite_bits(out.f);
-    U(_FIELDS)(C_FIN)
+#define MPAM_FIELD C_FIN
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef C_FIN
     printf("f %d %u %d", status, (unsigned)out.stage, finite);
 #define C_PUT(f) put_bits(out.f);
-    U(_FIELDS)(C_PUT)
+#define MPAM_FIELD C_PUT
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef C_PUT
     putchar('\n');
 }

@@ -10,7 +10,7 @@
  *
  * The scene header is injected with `-include`; this file never names it.
  * Everything scene-specific is reached by token pasting on SCENE / SCENE_UC:
- * actuator: <name>_real, <name>_state, <name>_forward, <name>_inverse, <NAME>_FIELDS,
+ * actuator: <name>_real, <name>_state, <name>_forward, <name>_inverse, <NAME>_FIELD_LIST,
  *           <NAME>_NFIELDS, <NAME>_HAS_INVERSE, <NAME>_P_MIN, <NAME>_P_MAX;
  * effector: <name>_real, <name>_tip, <name>_forward, <name>_inverse, <NAME>_HAS_JACOBIAN,
  *           <NAME>_HAS_INVERSE, <NAME>_P_MIN, <NAME>_P_MAX.
@@ -31,7 +31,7 @@
  *   t                  info     -> t <sizeof(real)> <has_jacobian> <has_inverse> <P_MIN> <P_MAX>
  * Numbers are parsed with strtod (decimal, hex floats, nan, inf, -inf), then
  * converted to <name>_real (IEEE round-to-nearest for a float scene).
- * Fields are printed in <NAME>_FIELDS order.  Every real is printed with
+ * Fields are printed in <NAME>_FIELD_LIST order.  Every real is printed with
  * "%.17g" after a cast to double, so the printed text round-trips exactly.
  * Before each call the outputs are preset to NaN (and an actuator's `stage`
  * to 255), so an output the scene forgets to write shows up as nan / 255.
@@ -54,7 +54,7 @@
 #define H_STR_(x) #x
 #define H_STR(x) H_STR_(x)
 
-/* S(_forward) -> <name>_forward, U(_FIELDS) -> <NAME>_FIELDS */
+/* S(_forward) -> <name>_forward, U(_FIELD_LIST) -> <NAME>_FIELD_LIST */
 #define S(suffix) H_CAT(SCENE, suffix)
 #define U(suffix) H_CAT(SCENE_UC, suffix)
 
@@ -110,7 +110,9 @@ enum {
 
 /* Compile-time contract checks: <NAME>_NFIELDS equals the X-macro length. */
 #define H_COUNT(f) +1
-typedef char h_check_nfields[(0 U(_FIELDS)(H_COUNT)) == U(_NFIELDS) ? 1 : -1];
+#define MPAM_FIELD H_COUNT
+typedef char h_check_nfields[(0 U(_FIELD_LIST)) == U(_NFIELDS) ? 1 : -1];
+#undef MPAM_FIELD
 
 /* Every field must be a <name>_real (an incompatible pointer is an error under
  * -Werror); `stage` must exist. Never called. */
@@ -118,7 +120,9 @@ typedef char h_check_nfields[(0 U(_FIELDS)(H_COUNT)) == U(_NFIELDS) ? 1 : -1];
 static void h_typecheck(state_t *s)
 {
     real_t *q;
-    U(_FIELDS)(H_TYPECHECK)
+#define MPAM_FIELD H_TYPECHECK
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
     (void)q;
     (void)s->stage;
 }
@@ -128,13 +132,17 @@ static void do_forward(const double *v)
     state_t out;
     int status;
 #define H_PRESET(f) out.f = (real_t)NAN;
-    U(_FIELDS)(H_PRESET)
+#define MPAM_FIELD H_PRESET
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_PRESET
     out.stage = (unsigned char)255;
     status = S(_forward)((real_t)v[0], &out);
     printf("f %d %u", status, (unsigned)out.stage);
 #define H_PRINT(f) print_real(out.f);
-    U(_FIELDS)(H_PRINT)
+#define MPAM_FIELD H_PRINT
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_PRINT
     putchar('\n');
 }
@@ -160,7 +168,9 @@ static int do_names(const char *s)
         return -1;
     fputs("n", stdout);
 #define H_NAME(f) fputs(" " #f, stdout);
-    U(_FIELDS)(H_NAME)
+#define MPAM_FIELD H_NAME
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_NAME
     putchar('\n');
     return 0;

@@ -39,7 +39,9 @@ typedef char h_is_q15[U(_Q15) == 1 ? 1 : -1];
 static void h_typecheck(state_t *s)
 {
     int16_t *q;
-    U(_FIELDS)(H_TYPECHECK)
+#define MPAM_FIELD H_TYPECHECK
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
     (void)q;
     (void)s->stage;
 }
@@ -49,13 +51,17 @@ static void do_forward(uint16_t code)
     state_t out;
     int status;
 #define H_PRESET(f) out.f = INT16_MIN;
-    U(_FIELDS)(H_PRESET)
+#define MPAM_FIELD H_PRESET
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_PRESET
     out.stage = (unsigned char)255;
     status = S(_forward)(code, &out);
     printf("f %d %u", status, (unsigned)out.stage);
 #define H_PRINT(f) printf(" %d", (int)out.f);
-    U(_FIELDS)(H_PRINT)
+#define MPAM_FIELD H_PRINT
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_PRINT
     putchar('\n');
 }
@@ -115,7 +121,9 @@ int main(void)
         } else if (s[0] == 'n' && parse_longs(s + 1, v, 0) == 0) {
             fputs("n", stdout);
 #define H_NAME(f) fputs(" " #f, stdout);
-            U(_FIELDS)(H_NAME)
+#define MPAM_FIELD H_NAME
+            U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef H_NAME
             putchar('\n');
         } else if (s[0] == 't' && parse_longs(s + 1, v, 0) == 0) {

@@ -91,11 +91,15 @@ static int finite_bits(float x)
 
 
 #define W_COUNT(f) +1
-enum { NF = 0 U(_FIELDS)(W_COUNT) };
+#define MPAM_FIELD W_COUNT
+enum { NF = 0 U(_FIELD_LIST) };
+#undef MPAM_FIELD
 
 static const char *const names[NF] = {
 #define W_NAME(f) #f,
-    U(_FIELDS)(W_NAME)
+#define MPAM_FIELD W_NAME
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef W_NAME
 };
 
@@ -103,7 +107,9 @@ static void values(const state_t *s, float *v)
 {
     int i = 0;
 #define W_GET(f) v[i++] = s->f;
-    U(_FIELDS)(W_GET)
+#define MPAM_FIELD W_GET
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef W_GET
     (void)i;
 }
@@ -112,7 +118,9 @@ static void ref_values(const rstate_t *r, double *v)
 {
     int i = 0;
 #define W_GET(f) v[i++] = r->f;
-    U(_FIELDS)(W_GET)
+#define MPAM_FIELD W_GET
+    U(_FIELD_LIST)
+#undef MPAM_FIELD
 #undef W_GET
     (void)i;
 }
