@@ -31,8 +31,8 @@ typedef struct {
 
 #define TOY_P_MIN  0.0f
 #define TOY_P_MAX  6.0e5f
-#define TOY_FIELDS(X) X(dl) X(beta) \\
-                      X(dr) X(ddl_dp)
+#define TOY_FIELD_LIST MPAM_FIELD(dl) MPAM_FIELD(beta) \\
+                       MPAM_FIELD(dr) MPAM_FIELD(ddl_dp)
 #define TOY_NFIELDS 4
 #define TOY_HAS_INVERSE 1
 

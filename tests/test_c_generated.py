@@ -60,8 +60,8 @@ def test_header_contract(key, tmp_path_factory):
     assert re.search(r"unsigned\s+char\s+stage\s*;", code)
     for k, v in H.STATUS.items():  # named status codes
         assert re.search(rf"^#define\s+{NAME}_{k}\s+{v}\b", code, flags=re.M), f"{NAME}_{k} {v}"
-    xs = r"\s*".join(rf"X\({f}\)" for f in sc.outputs.fields)
-    assert re.search(rf"^#define\s+{NAME}_FIELDS\(X\)\s+{xs}\s*$", code, flags=re.M)
+    xs = r"\s*".join(rf"MPAM_FIELD\({f}\)" for f in sc.outputs.fields)
+    assert re.search(rf"^#define\s+{NAME}_FIELD_LIST\s+{xs}\s*$", code, flags=re.M)
     assert re.search(rf"^#define\s+{NAME}_NFIELDS\s+{len(sc.outputs.fields)}\s*$", code, flags=re.M)
     assert re.search(rf"^#define\s+{NAME}_HAS_INVERSE\s+{int(sc.outputs.inverse)}\s*$", code, flags=re.M)
     assert re.search(rf"\bint\s+{name}_forward\s*\(\s*{name}_real\s+p_i\s*,\s*{name}_state\s*\*\s*out\s*\)\s*;", code)

@@ -73,7 +73,7 @@ typedef struct {{
 
 #define {up}_P_MIN  {_lit(P_MIN, real)}
 #define {up}_P_MAX  {_lit(P_MAX, real)}
-#define {up}_FIELDS(X) {" ".join(f"X({f})" for f in fields)}
+#define {up}_FIELD_LIST {" ".join(f"MPAM_FIELD({f})" for f in fields)}
 #define {up}_NFIELDS {len(fields)}
 #define {up}_HAS_INVERSE {int(has_inverse)}
 

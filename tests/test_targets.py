@@ -316,7 +316,7 @@ typedef struct { t_real dl; unsigned char stage; } t_state;
 %s
 #define T_P_MIN 0.0f
 #define T_P_MAX 1.0e5f
-#define T_FIELDS(X) X(dl)
+#define T_FIELD_LIST MPAM_FIELD(dl)
 #define T_NFIELDS 1
 #define T_HAS_INVERSE 0
 int t_forward(t_real p_i, t_state *out);

@@ -229,7 +229,7 @@ typedef struct { toy_real dl; unsigned char stage; } toy_state;
 #define TOY_P_MIN 0.0f
 #define TOY_P_MAX 1000.0f
 #define TOY_P_C 500.0f
-#define TOY_FIELDS(X) X(dl)
+#define TOY_FIELD_LIST MPAM_FIELD(dl)
 #define TOY_NFIELDS 1
 #define TOY_HAS_INVERSE 0
 int toy_forward(toy_real p_i, toy_state *out);
