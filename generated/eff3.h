@@ -75,9 +75,7 @@ typedef struct {
 #define EFF3_REACH_TOL  6.866480930511898e-07f /* m, a target this close to the closed-form tip is reached */
 #define EFF3_NEWTON_EVALS 3 /* unreachable target: tip evaluations of the Newton iteration, at most */
 
-/* The scalar members of eff3_tip, in order: an X-macro list (MISRA rule 20.7 holds, no
- * macro parameter). To apply a macro M to each: #define MPAM_FIELD M, expand
- * EFF3_FIELD_LIST, #undef MPAM_FIELD. */
+/* The scalar members of eff3_tip, in order (X-macro: #define MPAM_FIELD M to apply M). */
 #define EFF3_FIELD_LIST MPAM_FIELD(x) MPAM_FIELD(y) MPAM_FIELD(z)
 #define EFF3_NFIELDS 3
 #define EFF3_HAS_JACOBIAN 1

@@ -62,9 +62,7 @@ typedef struct {
 #define MPAM60_DL_MIN  -0.011839642189443111f /* m, displacements the inverse reaches */
 #define MPAM60_DL_MAX  2.242840935196e-07f /* m */
 
-/* The fields of mpam60_state, in order: an X-macro list (MISRA rule 20.7 holds, no
- * macro parameter). To apply a macro M to each: #define MPAM_FIELD M, expand
- * MPAM60_FIELD_LIST, #undef MPAM_FIELD. */
+/* The fields of mpam60_state, in order (X-macro: #define MPAM_FIELD M to apply M). */
 #define MPAM60_FIELD_LIST MPAM_FIELD(dl) MPAM_FIELD(beta) MPAM_FIELD(dr) MPAM_FIELD(p_o) MPAM_FIELD(ddl_dp) MPAM_FIELD(dbeta_dp)
 #define MPAM60_NFIELDS 6
 #define MPAM60_HAS_INVERSE 1

@@ -92,9 +92,7 @@ typedef struct {
 #define MPAM60_Q15_DL_MIN  -0.011839545331895351f /* m: DL_MIN_RAW * DL_SCALE */
 #define MPAM60_Q15_DL_MAX  3.616232504555228e-07f /* m */
 
-/* The fields of mpam60_q15_state, in order: an X-macro list (MISRA rule 20.7 holds, no
- * macro parameter). To apply a macro M to each: #define MPAM_FIELD M, expand
- * MPAM60_Q15_FIELD_LIST, #undef MPAM_FIELD. */
+/* The fields of mpam60_q15_state, in order (X-macro: #define MPAM_FIELD M to apply M). */
 #define MPAM60_Q15_FIELD_LIST MPAM_FIELD(dl) MPAM_FIELD(beta) MPAM_FIELD(dr) MPAM_FIELD(p_o) MPAM_FIELD(ddl_dp) MPAM_FIELD(dbeta_dp)
 #define MPAM60_Q15_NFIELDS 6
 #define MPAM60_Q15_HAS_INVERSE 1

@@ -62,9 +62,7 @@ typedef struct {
 #define MPAM70_DL_MIN  -0.013812916353344917f /* m, displacements the inverse reaches */
 #define MPAM70_DL_MAX  2.6166480893152766e-07f /* m */
 
-/* The fields of mpam70_state, in order: an X-macro list (MISRA rule 20.7 holds, no
- * macro parameter). To apply a macro M to each: #define MPAM_FIELD M, expand
- * MPAM70_FIELD_LIST, #undef MPAM_FIELD. */
+/* The fields of mpam70_state, in order (X-macro: #define MPAM_FIELD M to apply M). */
 #define MPAM70_FIELD_LIST MPAM_FIELD(dl) MPAM_FIELD(beta) MPAM_FIELD(dr) MPAM_FIELD(p_o) MPAM_FIELD(ddl_dp) MPAM_FIELD(dbeta_dp)
 #define MPAM70_NFIELDS 6
 #define MPAM70_HAS_INVERSE 1
