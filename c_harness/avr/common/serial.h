@@ -138,6 +138,23 @@ static uint8_t tx_line(const char *s, uint8_t n)
     return 1;
 }
 
+/* Room a periodic telemetry line leaves free in the transmit buffer, so that the reply to a
+ * command ('a', 'e', 'f' lines, shorter than this) is not dropped because telemetry filled the
+ * buffer first: telemetry yields, replies do not. */
+#ifndef TX_REPLY_ROOM
+#define TX_REPLY_ROOM 48u
+#endif
+
+/* Queue a telemetry line only if TX_REPLY_ROOM bytes stay free after it (else it is dropped). */
+static uint8_t tx_telemetry(const char *s, uint8_t n)
+{
+    if ((uint16_t)n + TX_REPLY_ROOM > (uint16_t)tx_free()) {
+        tx_dropped++;
+        return 0;
+    }
+    return tx_line(s, n);
+}
+
 /* Queue a line, waiting for room (start-up and end of run only). */
 static void tx_line_wait(const char *s, uint8_t n)
 {

@@ -1051,7 +1051,7 @@ static void telemetry_task(void)
 #ifdef PLANT_SIM
     ln_i32(&l, round_i32(pp));
 #endif
-    tx_line(l.b, ln_end(&l));
+    tx_telemetry(l.b, ln_end(&l));  /* yields to replies (serial.h) */
     c = work_cycles(&w);
     if (c > cyc_telemetry_max) {
         cyc_telemetry_max = c;

@@ -1085,7 +1085,7 @@ static void telemetry_task(void)
     for (i = 0; i < NCH; i++)
         ln_i32(&l, round_i32(pp[i]));
 #endif
-    tx_line(l.b, ln_end(&l));
+    tx_telemetry(l.b, ln_end(&l));  /* yields to replies (serial.h) */
     cyc = work_cycles(&w);
     if (cyc > cyc_telemetry_max)
         cyc_telemetry_max = cyc;
