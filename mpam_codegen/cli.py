@@ -34,6 +34,7 @@ from mpam_codegen.pipeline.library import build_library
 from mpam_codegen.reports.bench import main as bench_main
 from mpam_codegen.reports.avr import write_report
 from mpam_codegen.reports.effector_doc import write_section as write_effector_section
+from mpam_codegen.check import misra as misra_check
 from mpam_codegen.reports import misra as misra_report
 from mpam_codegen.calibrate import fit as fit_mod
 from mpam_codegen.check import verify as verify_mod
@@ -145,6 +146,13 @@ def cmd_build(args) -> int:
         return 0
     specs = args.scene or scene_mod.shipped()
     build_scenes(specs, Path(args.out or "generated"), check=args.check, verbose=not args.quiet)
+    if not args.check and not args.scene and args.out in (None, "generated") and misra_report.DOC.is_file():
+        # the repository's deviation record goes with the C it describes (issue 15)
+        if misra_check.available("misra") and misra_check.available("clang") and misra_check.available("avr-gcc"):
+            print(misra_report.write(misra_report.DOC, Path("generated")))
+        else:
+            print(f"{misra_report.DOC} not refreshed: cppcheck, clang or avr-gcc is missing "
+                  "(sh tools/bootstrap installs them; then `python -m mpam_codegen misra`)", file=sys.stderr)
     return 0
 
 
