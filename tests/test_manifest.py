@@ -36,8 +36,8 @@ def test_manifest_matches_header_and_scene(name):
     for code in set(contract.STATUS) - set(status):
         assert not re.search(rf"^#define\s+{N}_{code}\b", h, flags=re.M), code
     assert m["p_min"] == _macro(h, f"{N}_P_MIN") and m["p_max"] == _macro(h, f"{N}_P_MAX")
-    xs = " ".join(f"X({f})" for f in m["fields"])
-    assert re.search(rf"^#define\s+{N}_FIELDS\(X\)\s+{re.escape(xs)}\s*$", h, flags=re.M)
+    xs = " ".join(f"MPAM_FIELD({f})" for f in m["fields"])
+    assert re.search(rf"^#define\s+{N}_FIELD_LIST\s+{re.escape(xs)}\s*$", h, flags=re.M)
     if isinstance(sc, EffectorScene):
         assert m["kind"] == "effector" and len(m["actuators"]) >= 1
         assert all(a["kind"] == "actuator" for a in m["actuators"])
