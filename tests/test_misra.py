@@ -1,8 +1,9 @@
 """MISRA C:2012 and strict warnings on the emitted C (issue 15; docs/misra.md).
 
-Every tier of a scene the project ships nothing like (mpam60's tube with another braid and length,
-each tier pinned) is emitted once per module, unmeasured, and checked with cppcheck's MISRA addon,
-cppcheck's own checks, host gcc, avr-gcc and clang -Weverything (mpam_codegen/check/misra.py).
+Every tier of scenes the project ships nothing like (mpam60's tube with another braid and length,
+and an end-effector with another tube, offset, phases and range; each tier pinned) is emitted once
+per module, unmeasured, and checked with cppcheck's MISRA addon, cppcheck's own checks, host gcc,
+avr-gcc and clang -Weverything (mpam_codegen/check/misra.py).
 Any finding of a mandatory or required rule, of cppcheck's checks or of a compiler fails; advisory
 findings must have a rationale in the record and stay under the tier's ceiling, so a new finding of
 any tool fails here.  docs/misra.md must be what `python -m mpam_codegen misra` writes now.
@@ -43,19 +44,49 @@ ADVISORY_CEILING = {
     "newton": 26,
     "newton_double": 26,
     "surrogate": 41,
-    "q15": 34,
-    "effector_rt": 121,
+    "q15": 35,
+    "effector_rt": 119,
     "effector_casadi": 120,
 }
 
 
-def _scene(kind: str, tier: str, real: str, name: str):
+#: An end-effector the project ships nothing like (another tube, offset, phases and range).
+UNSEEN_EFFECTOR = """\
+name = "misra_effector"
+[effector]
+offset = 4.5e-3
+phases_deg = [15.0, 135.0, 255.0]
+[actuator]
+E = 1.1e6
+nu = 0.47
+r_i = 0.27e-3
+r_b = 0.6e-3
+gap = 0.014e-3
+alpha_deg = 31.0
+l0 = 48e-3
+[range]
+p_min = 5e3
+p_max = 650e3
+[target]
+real = "float"
+tier = "surrogate"
+max_error = 2e-6
+"""
+
+
+def _scene(kind: str, tier: str, real: str, name: str, tmp: Path):
+    """The tier's build of a scene never seen: mpam60's tube with another braid angle and length (the
+    actuator tiers, q15 included), or UNSEEN_EFFECTOR."""
     if kind == "effector":
-        sc = load("eff3").changed("target", tier=tier, real=real)
-    elif real == "q15":
-        sc = load("mpam60_q15").changed("target", tier=tier)
+        p = tmp / "misra_effector.toml"
+        p.write_text(UNSEEN_EFFECTOR, encoding="utf-8")
+        sc = load(p).changed("target", tier=tier, real=real)
     else:
-        sc = load("mpam60").with_actuator(alpha_deg=33.0, l0=50e-3).changed("target", tier=tier, real=real)
+        sc = load("mpam60").with_actuator(alpha_deg=33.0, l0=50e-3)
+        if real == "q15":
+            sc = sc.changed("target", tier=tier, real=real, max_error=5e-5)
+        else:
+            sc = sc.changed("target", tier=tier, real=real)
     return sc.changed(name=f"misra_{name}")
 
 
@@ -65,7 +96,7 @@ def checked(tmp_path_factory):
     base = tmp_path_factory.mktemp("misra")
     out = {}
     for name, (kind, tier, real) in TIERS.items():
-        sc = _scene(kind, tier, real, name)
+        sc = _scene(kind, tier, real, name, base)
         gen = base / name / "gen"
         build.build_scene(sc, gen, measure=False, log=lambda s: None)
         c = gen / f"{sc.name}.c"
