@@ -274,6 +274,9 @@ def build_scene(scene: Scene, out_dir: Path, measure: bool = True, log=print) ->
         em = _cache_load(cache / key, scene)
         if em is not None:
             paths = write_pair(em, out_dir)
+            choice = getattr(em.code, "choice_txt", None)
+            if choice:  # what tier = "auto" chose, as the build that made the cached result said
+                log(f"[{scene.name}] {choice} (cached)")
             log(f"[{scene.name}] unchanged since the last build (cache {key[:12]}): wrote {paths[0]}, {paths[1]}")
             return em
     log(f"[{scene.name}] model and tier ...")
