@@ -156,7 +156,7 @@ def mutable_statics(c_file: Path, work: Path) -> list[str]:
     src = _stage(c_file, work / "nm")
     out = []
     builds = [("", "gcc", "nm", ())]
-    if shutil.which("avr-gcc") and shutil.which("avr-nm"):
+    if runner.which("avr-gcc") and runner.which("avr-nm"):
         builds.append(("avr:", "avr-gcc", "avr-nm", ("-mmcu=atmega2560", "-Os")))
     for tag, cc, nm, flags in builds:
         obj = src.with_name(src.stem + (".avr.o" if tag else ".o"))
